@@ -1,0 +1,2 @@
+# No rebalancing: the training split keeps the data's own state frequencies.
+method: none

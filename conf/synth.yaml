@@ -1,0 +1,11 @@
+# tailq synth: write known-truth recordings in the exact highD CSV format.
+defaults:
+  - paths: default
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+  - _self_
+
+out: ???  # directory to write NN_tracks.csv, NN_tracksMeta.csv, NN_recordingMeta.csv into
+recordings: 2  # number of recordings
+duration: 120  # s per recording
+seed: 0

@@ -1,0 +1,192 @@
+"""``tailq prepare``: recordings -> validated, fingerprinted state->action dataset."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from omegaconf import DictConfig, OmegaConf
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from tailq.data.dataset import SCHEMA_VERSION, Prepared, load_prepared
+from tailq.data.features import ACTION_SETS, ACTION_UNITS, FEATURE_SETS, FEATURE_UNITS
+from tailq.data.highd import find_recordings, read_recording, read_truth_json, recording_files
+from tailq.data.samples import DhwCheck, SampleFilters, recording_samples
+from tailq.data.split import SPLITS, assign_splits, oversample_rare
+from tailq.errors import TailqError
+from tailq.runs import atomic_dir, atomic_write_json, provenance, sha256_file
+
+__all__ = ["resolve_source", "prepare_dataset", "print_summary", "run"]
+
+
+def resolve_source(data: DictConfig, paths: DictConfig) -> tuple[Path, list[int]]:
+    """Recordings directory and ids that ``data`` names; generates known-truth data if needed."""
+    if data.kind == "synthetic":
+        from tailq.data.synthetic import generate
+
+        root = Path(paths.cache) / "synthetic" / (
+            f"r{int(data.recordings)}-d{float(data.duration):g}-s{int(data.seed)}")
+        if not (root / "truth.json").is_file():
+            with atomic_dir(root) as tmp:
+                generate(tmp, recordings=int(data.recordings), duration_s=float(data.duration),
+                         seed=int(data.seed))
+        return root, find_recordings(root)
+    if data.kind == "highd":
+        if data.get("root") in (None, "???"):
+            raise TailqError("data=highd needs data.root=DIR (the directory of NN_tracks.csv ...)")
+        root = Path(data.root)
+        found = find_recordings(root)
+        ids = found if data.get("recordings") is None else [int(r) for r in data.recordings]
+        absent = sorted(set(ids) - set(found))
+        if absent:
+            raise TailqError(f"{root}: recording(s) {absent} not found (found {found})")
+        return root, ids
+    raise TailqError(f"unknown data.kind {data.kind!r}; use data=highd or data=synthetic")
+
+
+def _fingerprint(files: list[dict], settings: dict) -> str:
+    blob = json.dumps({"schema": SCHEMA_VERSION, "files": files, "settings": settings},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _norm(frame: pd.DataFrame, names: list[str]) -> dict:
+    return {n: {"mean": float(frame[n].mean()), "std": float(max(frame[n].std(ddof=0), 1e-6))}
+            for n in names}
+
+
+def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
+    """Prepare (or reuse) the dataset of ``cfg.data/features/split/balance``; returns it."""
+    feature_set = str(cfg.features.name)
+    if feature_set not in FEATURE_SETS:
+        raise TailqError(f"unknown features {feature_set!r}; use features=1d or features=2d")
+    root, ids = resolve_source(cfg.data, cfg.paths)
+    filters = SampleFilters.from_config(cfg.data)
+    truth = read_truth_json(root)
+
+    sources = []
+    for rec_id in ids:
+        extra = [root / f"{rec_id:02d}_truth.csv"] if truth is not None else []
+        for path in [*recording_files(root, rec_id).values(), *extra]:
+            if not path.is_file():
+                raise TailqError(f"{path}: missing file of the recording's triple")
+            sources.append({"path": path.name, "size": path.stat().st_size,
+                            "sha256": sha256_file(path)})
+    settings = {
+        "feature_set": feature_set,
+        "filters": OmegaConf.to_container(cfg.data, resolve=True) | {"root": None},
+        "split": OmegaConf.to_container(cfg.split, resolve=True),
+        "balance": OmegaConf.to_container(cfg.balance, resolve=True),
+    }
+    fingerprint = _fingerprint(sources, settings)
+    final = Path(cfg.paths.prepared) / f"{feature_set}-{fingerprint[:16]}"
+    if (final / "manifest.json").is_file():
+        return load_prepared(final)
+
+    parts, check, frame_rates = [], DhwCheck(), set()
+    with Progress(TextColumn("prepare {task.description}"), BarColumn(), TextColumn(
+            "{task.completed}/{task.total}"), TimeRemainingColumn(),
+            console=Console(stderr=True), transient=True, disable=not progress) as bar:
+        task = bar.add_task(str(root), total=len(ids))
+        for rec_id in ids:
+            rec = read_recording(root, rec_id)
+            samples, rec_check = recording_samples(rec, feature_set, filters)
+            parts.append(samples)
+            check.add(rec_check)
+            frame_rates.add(rec.frame_rate)
+            bar.advance(task)
+    samples = pd.concat(parts, ignore_index=True)
+    if len(samples) == 0:
+        raise TailqError(
+            f"{root}: no vehicle-following rows pass the filters {settings['filters']}")
+    if len(frame_rates) > 1:
+        raise TailqError(f"{root}: recordings disagree on frameRate {sorted(frame_rates)}")
+    verdict = check.verdict()
+    if verdict == "unknown":
+        print(f"warning: {root}: dhw matches neither the front-to-rear gap nor the front-to-front"
+              f" distance ({check.as_dict()}); rollouts will assume front_to_rear",
+              file=sys.stderr)
+
+    label = assign_splits(samples, str(cfg.split.by), dict(cfg.split.fractions),
+                          int(cfg.split.seed))
+    splits = {name: samples[label == name].reset_index(drop=True) for name in SPLITS}
+    features, actions = list(FEATURE_SETS[feature_set]), list(ACTION_SETS[feature_set])
+    norm = {"features": _norm(splits["train"], features),
+            "actions": _norm(splits["train"], actions)}
+    balance = {"method": str(cfg.balance.method)}
+    if cfg.balance.method == "oversample":
+        splits["train"], summary = oversample_rare(
+            splits["train"], list(cfg.balance.features), int(cfg.balance.bins),
+            float(cfg.balance.max_weight), int(cfg.balance.seed))
+        balance |= summary
+    elif cfg.balance.method != "none":
+        raise TailqError(f"unknown balance.method {cfg.balance.method!r}; use none or oversample")
+
+    oracle = None
+    if truth is not None and int(truth.get("action_offset", 0)) == filters.action_offset:
+        oracle = {"generator": truth["generator"], "version": truth.get("version"),
+                  "params": truth["params"]}
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        **provenance(),
+        "fingerprint": fingerprint,
+        "source": {"root": str(root.resolve()), "recordings": ids, "files": sources},
+        "feature_set": feature_set,
+        "features": [{"name": n, "unit": FEATURE_UNITS[n]} for n in features],
+        "actions": [{"name": n, "unit": ACTION_UNITS[n]} for n in actions],
+        "norm": norm,
+        "rows": {name: int((label == name).sum()) for name in SPLITS},
+        "rows_train_balanced": len(splits["train"]),
+        "vehicles": {name: int(splits[name][["recording_id", "vehicle_id"]].drop_duplicates()
+                               .shape[0]) for name in SPLITS},
+        "filters": settings["filters"],
+        "action_offset": filters.action_offset,
+        "frame_rate": frame_rates.pop(),
+        "dhw_definition": "front_to_rear" if verdict == "unknown" else verdict,
+        "dhw_check": check.as_dict(),
+        "split": settings["split"],
+        "balance": balance,
+        "oracle": oracle,
+    }
+    with atomic_dir(final) as tmp:
+        for name, frame in splits.items():
+            pq.write_table(pa.Table.from_pandas(frame, preserve_index=False),
+                           tmp / f"{name}.parquet", compression="zstd")
+        atomic_write_json(tmp / "manifest.json", manifest)
+    return load_prepared(final)
+
+
+def print_summary(prepared: Prepared, console: Console | None = None) -> None:
+    """Rows per split and feature ranges of the training split, as rich tables."""
+    console = console or Console()
+    m = prepared.manifest
+    rows = Table(title=f"prepared {prepared.path.name}  (dhw: {m['dhw_definition']},"
+                       f" oracle: {'yes' if m['oracle'] else 'no'})")
+    for col in ("split", "rows", "vehicles"):
+        rows.add_column(col, justify="right")
+    for name in SPLITS:
+        rows.add_row(name, f"{m['rows'][name]:,}", f"{m['vehicles'][name]:,}")
+    console.print(rows)
+    train = prepared.frame("train")
+    ranges = Table(title="training split ranges")
+    for col in ("column", "unit", "min", "median", "max"):
+        ranges.add_column(col, justify="right")
+    for entry in m["features"] + m["actions"]:
+        values = train[entry["name"]].to_numpy()
+        ranges.add_row(entry["name"], entry["unit"],
+                       *(f"{v:.3g}" for v in np.quantile(values, [0.0, 0.5, 1.0])))
+    console.print(ranges)
+
+
+def run(cfg: DictConfig) -> Path:
+    prepared = prepare_dataset(cfg, progress=bool(cfg.progress))
+    print_summary(prepared)
+    return prepared.path

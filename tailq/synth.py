@@ -1,0 +1,29 @@
+"""``tailq synth``: write known-truth recordings in the exact highD CSV format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from tailq.data.synthetic import generate
+from tailq.errors import TailqError
+from tailq.runs import atomic_dir
+
+__all__ = ["run"]
+
+
+def run(cfg: DictConfig) -> Path:
+    out = Path(str(cfg.out))
+    if out.exists() and any(out.iterdir()):
+        raise TailqError(f"{out}: output directory exists and is not empty; runs are never"
+                         " overwritten, choose a new out=")
+    if int(cfg.recordings) < 1 or float(cfg.duration) <= 0:
+        raise TailqError("synth needs recordings >= 1 and duration > 0")
+    if out.exists():
+        out.rmdir()
+    with atomic_dir(out) as tmp:
+        files = generate(tmp, recordings=int(cfg.recordings), duration_s=float(cfg.duration),
+                         seed=int(cfg.seed))
+    print(f"wrote {len(files)} files for {int(cfg.recordings)} recording(s)")
+    return out
