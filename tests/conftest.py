@@ -1,0 +1,41 @@
+"""Shared fixtures: the committed highD-format recordings and a CLI runner."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+EDGE = FIXTURES / "edge"  # hand-made edge cases, see fixtures/make_edge.py
+TINY = FIXTURES / "highd_tiny"  # made by `tailq synth`, see fixtures/README.md
+
+
+def run_cli(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    """Run ``tailq <args>`` in a subprocess, as a user's shell script would."""
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+    proc = subprocess.run([sys.executable, "-m", "tailq.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"tailq {' '.join(args)} failed ({proc.returncode}):\n"
+                             f"{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def last_output(proc: subprocess.CompletedProcess) -> Path:
+    """The path of the ``output: <path>`` line every subcommand prints last."""
+    line = proc.stdout.strip().splitlines()[-1]
+    assert line.startswith("output: "), proc.stdout
+    return Path(line.removeprefix("output: "))
+
+
+@pytest.fixture
+def edge_copy(tmp_path: Path) -> Path:
+    """A writable copy of the hand-made edge recording."""
+    dst = tmp_path / "edge"
+    shutil.copytree(EDGE, dst)
+    return dst
