@@ -9,3 +9,4 @@ out: ???  # directory to write NN_tracks.csv, NN_tracksMeta.csv, NN_recordingMet
 recordings: 2  # number of recordings
 duration: 120  # s per recording
 seed: 0
+params: {}  # generator overrides, e.g. +params.road_length=100 (see docs/synthetic.md)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from tailq.data.synthetic import generate
 from tailq.errors import TailqError
@@ -23,7 +23,8 @@ def run(cfg: DictConfig) -> Path:
     if out.exists():
         out.rmdir()
     with atomic_dir(out) as tmp:
+        params = OmegaConf.to_container(cfg.params, resolve=True) if cfg.get("params") else {}
         files = generate(tmp, recordings=int(cfg.recordings), duration_s=float(cfg.duration),
-                         seed=int(cfg.seed))
+                         seed=int(cfg.seed), **params)
     print(f"wrote {len(files)} files for {int(cfg.recordings)} recording(s)")
     return out

@@ -39,3 +39,26 @@ def edge_copy(tmp_path: Path) -> Path:
     dst = tmp_path / "edge"
     shutil.copytree(EDGE, dst)
     return dst
+
+
+TINY_DATA = [f"data.root={TINY}", "data=highd", "data.stride=1", "data.min_follow_s=1"]
+
+
+def compose(config: str, overrides: list[str]):
+    """Compose a primary config from ``conf/`` the way the CLI does, for in-process tasks."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    from tailq.cli import conf_dir
+
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return hydra_compose(config_name=config, overrides=overrides)
+
+
+@pytest.fixture
+def tiny_prepared(tmp_path: Path):
+    """The tiny fixture prepared (1d) into a temporary root."""
+    from tailq.prepare import prepare_dataset
+
+    cfg = compose("prepare", [*TINY_DATA, f"paths.root={tmp_path}", "progress=false"])
+    return prepare_dataset(cfg, progress=False)

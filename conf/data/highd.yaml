@@ -1,6 +1,6 @@
 # Real highD (or any directory in its format): NN_tracks.csv, NN_tracksMeta.csv, NN_recordingMeta.csv.
 defaults:
-  - filters
+  - filters@_here_: default
   - _self_
 
 kind: highd

@@ -1,6 +1,6 @@
 # The embedded default: known-truth recordings generated into the cache, then prepared.
 defaults:
-  - filters
+  - filters@_here_: default
   - _self_
 
 kind: synthetic

@@ -5,6 +5,8 @@ paths:
   prepared: ${paths.root}/prepared  # prepared datasets, one directory per content fingerprint
   cache: ${paths.root}/cache  # generated known-truth recordings
 hydra:
+  help:
+    app_name: tailq
   run:
     dir: .
   sweep:

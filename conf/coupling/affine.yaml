@@ -1,0 +1,2 @@
+# Affine transformer: z -> mu + softplus(s) z.
+name: affine

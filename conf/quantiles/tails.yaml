@@ -1,0 +1,3 @@
+# Only the tails, for quick tail studies.
+name: tails
+levels: [0.001, 0.01, 0.99, 0.999]
