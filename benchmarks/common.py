@@ -1,0 +1,42 @@
+"""Helpers shared by the benchmarks: timing subprocesses with their peak memory, medians."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+__all__ = ["timed_subprocess", "median", "now", "python"]
+
+python = sys.executable
+
+
+def timed_subprocess(args: list[str], env: dict | None = None) -> tuple[float, float]:
+    """Run ``args``; return (wall seconds, peak RSS of that child in MB).
+
+    Each measurement runs in a fresh ``python -c`` wrapper so that ``RUSAGE_CHILDREN`` reports
+    only this command's peak, not an earlier, larger one.
+    """
+    wrapper = (
+        "import resource, subprocess, sys, time; t = time.perf_counter();"
+        "rc = subprocess.run(sys.argv[1:]).returncode; dt = time.perf_counter() - t;"
+        "print(dt, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, rc)"
+    )
+    out = subprocess.run([python, "-c", wrapper, *args], capture_output=True, text=True,
+                         env={**os.environ, **(env or {})}, check=True)
+    seconds, rss_mb, rc = out.stdout.strip().splitlines()[-1].split()
+    if int(rc) != 0:
+        raise RuntimeError(f"{args} failed:\n{out.stderr[-2000:]}")
+    return float(seconds), float(rss_mb)
+
+
+def median(values: list[float]) -> float:
+    return statistics.median(values)
+
+
+def now() -> str:
+    return time.strftime("%Y-%m-%d %H:%M")
+
+
