@@ -1,11 +1,35 @@
 #!/usr/bin/env bash
-# The main job on the embedded default: known-truth recordings -> prepared dataset -> ...
+# The main job on the embedded default: known-truth recordings -> prepared dataset -> the paper's
+# six 1D methods -> Table I with oracle ratios and figures -> closed-loop rollouts of QR.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$PWD/.venv/bin:$PATH"
 root=${TAILQ_DEMO_ROOT:-demo_outputs}
-last_output() { tail -n 1 | sed -n 's/^output: //p'; }
+epochs=${TAILQ_DEMO_EPOCHS:-8}
+last_output() { sed -n 's/^output: //p' | tail -n 1; }
 
-echo "== prepare: known-truth recordings (data=synthetic) -> versioned dataset"
-prepared=$(tailq prepare paths.root="$root" | tee /dev/stderr | last_output)
-echo "prepared dataset: $prepared"
+echo "== 1/4 prepare: known-truth recordings (data=synthetic) -> versioned dataset"
+dataset=$(tailq prepare paths.root="$root" | tee /dev/stderr | last_output)
+
+echo "== 2/4 train: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq ($epochs epochs, 2 at a time)"
+printf '%s\n' "model=qr" "model=dgp" "model=anf coupling=affine" "model=anf coupling=nlsq" \
+  "model=aqf coupling=affine" "model=aqf coupling=nlsq" |
+  xargs -P 2 -I{} sh -c "tailq train dataset=$dataset paths.root=$root trainer.epochs=$epochs \
+    progress=false {} | sed -n 's/^output: //p'" > "$root/demo_runs.txt"
+runs=$(paste -sd, "$root/demo_runs.txt")
+
+echo "== 3/4 report: Table I with oracle ratios, calibration and figures"
+report=$(tailq report "runs=[$runs]" paths.root="$root" progress=false | tee /dev/stderr |
+  last_output)
+
+echo "== 4/4 rollout: QR in closed loop at alpha = 0.5, 0.75, 0.95, 0.99 (+ sampled, IDM)"
+qr_run=$(grep -- '-QR-1d-' "$root/demo_runs.txt" | head -n 1)
+rollout=$(tailq rollout run="'$qr_run'" paths.root="$root" rollout.scenarios=20 progress=false |
+  tee /dev/stderr | last_output)
+
+echo
+echo "dataset: $dataset"
+echo "runs:    $(tr '\n' ' ' < "$root/demo_runs.txt")"
+echo "report:  $report"
+echo "rollout: $rollout"
+echo "output: $report"

@@ -15,6 +15,10 @@ __all__ = ["SUBCOMMANDS", "conf_dir", "main"]
 SUBCOMMANDS: dict[str, str] = {
     "synth": "write known-truth recordings in the highD format",
     "prepare": "turn highD-format recordings into a versioned state->action dataset",
+    "train": "fit a quantile model (QR, DGP, ANF, AQF) on a prepared dataset",
+    "evaluate": "score trained runs on a test split: pinball, coverage, oracle ratio, CIs",
+    "report": "side-by-side tables and figures of several runs or evaluations",
+    "rollout": "closed-loop vehicle-following rollouts of trained models in highway-env",
 }
 
 

@@ -34,7 +34,7 @@ def new_run_dir(root: str | Path, kind: str, tag: str) -> Path:
     parent = Path(root) / kind
     parent.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    safe_tag = "".join(c if c.isalnum() or c in "-_.=," else "_" for c in tag)[:80]
+    safe_tag = "".join(c if c.isalnum() or c in "-_." else "_" for c in tag)[:80]  # Hydra-safe
     for k in range(10_000):
         path = parent / f"{stamp}-{safe_tag}-{k}"
         try:

@@ -1,0 +1,191 @@
+"""``tailq evaluate``: score trained runs on a test split: pinball, coverage, oracle ratio, CIs."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from rich.console import Console
+
+from tailq.data.dataset import Prepared, load_prepared
+from tailq.errors import TailqError
+from tailq.runs import atomic_write_json, new_run_dir, provenance
+from tailq.scoring import Method, Settings, baseline_index, score_dataset
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "find_runs",
+    "load_methods",
+    "dataset_oracle",
+    "evaluate_methods",
+    "write_outputs",
+    "run",
+]
+
+SCHEMA_VERSION = 1  # of metrics.json (docs/metrics.md)
+
+def find_runs(entries: str | Path | Iterable[str | Path]) -> list[Path]:
+    """Training run directories named by ``entries``: runs themselves or sweeps holding them.
+
+    Example:
+        >>> find_runs([])
+        []
+    """
+    if isinstance(entries, str | Path):
+        entries = [entries]
+    found: list[Path] = []
+    for entry in map(Path, entries):
+        if not entry.is_dir():
+            raise TailqError(f"{entry}: no such run directory")
+        if _is_run(entry):
+            runs = [entry]
+        else:
+            runs = sorted(p.parent for p in entry.rglob("summary.json") if _is_run(p.parent))
+        if not runs:
+            raise TailqError(f"{entry}: neither a training run (summary.json + model.pt) nor a"
+                             " directory holding any")
+        found += [r.resolve() for r in runs if r.resolve() not in found]
+    return found
+
+
+def _is_run(path: Path) -> bool:
+    return (path / "summary.json").is_file() and (path / "model.pt").is_file()
+
+
+def load_methods(runs: Sequence[Path], device: str = "cpu") -> list[Method]:
+    """Load each run's best model; display names are made unique with the run's directory."""
+    from tailq.models import load_model
+
+    methods = []
+    for run in runs:
+        try:
+            summary = json.loads((run / "summary.json").read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise TailqError(f"{run / 'summary.json'}: unreadable ({err})") from None
+        model = load_model(run / "model.pt", map_location=device).eval()
+        name = str(summary.get("name") or summary.get("model") or run.name)
+        methods.append(Method(name=name, model=model, run=run, summary=summary))
+    counts: dict[str, int] = {}
+    for m in methods:
+        counts[m.name] = counts.get(m.name, 0) + 1
+    for m in methods:
+        if counts[m.name] > 1:
+            m.name = f"{m.name} [{m.run.name}]"
+    return methods
+
+
+def _trained_names(method: Method) -> tuple[list[str], list[str]] | None:
+    """The feature and action names a run was trained on, from its dataset or feature set."""
+    dataset = method.summary.get("dataset")
+    if dataset and (Path(dataset) / "manifest.json").is_file():
+        trained = load_prepared(dataset)
+        return trained.feature_names, trained.action_names
+    from tailq.data.features import ACTION_SETS, FEATURE_SETS
+
+    fs = method.summary.get("feature_set")
+    if fs in FEATURE_SETS:
+        return list(FEATURE_SETS[fs]), list(ACTION_SETS[fs])
+    return None
+
+
+def _check_compatible(method: Method, prepared: Prepared) -> None:
+    trained = _trained_names(method)
+    if trained is not None and (trained[0] != prepared.feature_names
+                                or trained[1] != prepared.action_names):
+        raise TailqError(
+            f"{method.run or method.name}: trained on features {trained[0]} -> {trained[1]},"
+            f" but {prepared.path} has {prepared.feature_names} -> {prepared.action_names}")
+    model = method.model
+    for attr, want in (("n_features", prepared.feature_names), ("n_actions",
+                                                                 prepared.action_names)):
+        got = getattr(model, attr, len(want))
+        if got != len(want):
+            raise TailqError(f"{method.run or method.name}: model has {attr}={got}, but"
+                             f" {prepared.path} has {len(want)} ({want})")
+
+
+def dataset_oracle(prepared: Prepared) -> Any:
+    """The exact quantile function the dataset's manifest names, or None (real data)."""
+    if prepared.manifest.get("oracle") is None:
+        return None
+    from tailq.data.synthetic import oracle_from_manifest
+
+    try:
+        return oracle_from_manifest(prepared.manifest)
+    except ValueError as err:
+        raise TailqError(f"{prepared.path}: {err}") from None
+
+
+def evaluate_methods(
+    methods: Sequence[Method], settings: Settings, dataset: str | Path | None = None,
+) -> dict:
+    """Score every method on its own run's dataset (or all on ``dataset``): the metrics.json dict.
+
+    Methods sharing a dataset are scored in one pass, so their paired differences and CIs use
+    the same rows and the same vehicle resamples.
+    """
+    groups: dict[Path, list[Method]] = {}
+    for m in methods:
+        path = dataset if dataset is not None else m.summary.get("dataset")
+        if path is None:
+            raise TailqError(f"{m.run}: summary.json names no dataset; pass dataset=DIR")
+        groups.setdefault(Path(path).resolve(), []).append(m)
+    if settings.baseline is not None and baseline_index(methods, settings.baseline) is None:
+        raise TailqError(f"baseline={settings.baseline!r} is none of the evaluated runs"
+                         f" {[m.name for m in methods]}")
+    out: dict[str, Any] = {
+        "schema_version": SCHEMA_VERSION, "kind": "tailq.evaluate", **provenance(),
+        "subset": settings.subset, "levels": settings.levels,
+        "intervals": {k: list(v) for k, v in settings.intervals.items()},
+        "crps_grid": settings.crps_grid,
+        "bootstrap": {"n": settings.bootstrap_n, "ci": settings.bootstrap_ci,
+                      "seed": settings.bootstrap_seed, "method": settings.bootstrap_method,
+                      "unit": "vehicle (recording_id, vehicle_id)"},
+        "units": "m/s^2", "methods": [], "oracle": [], "differences": [],
+    }
+    for path, group in groups.items():
+        prepared = load_prepared(path)
+        for m in group:
+            _check_compatible(m, prepared)
+        entries, oracle, diffs = score_dataset(prepared, group, settings, dataset_oracle(prepared))
+        out["methods"] += entries
+        out["oracle"] += [oracle] if oracle is not None else []
+        out["differences"] += [d | {"dataset": str(path)} for d in diffs]
+    return out
+
+
+def write_outputs(metrics: dict, out: Path, figures: bool = True,
+                  console: Console | None = None) -> Path:
+    """Write metrics.json, the tables and the figures into ``out``; print the terminal table."""
+    from tailq import tables
+
+    atomic_write_json(out / "metrics.json", metrics)
+    tables.write_tables(metrics, out)
+    if figures:
+        from tailq import figures as F
+
+        F.write_figures(metrics, out)
+    # a pipe gets 80 columns by default, too narrow for nine levels
+    tables.print_tables(metrics, console or Console(width=None if sys.stdout.isatty() else 160))
+    return out
+
+
+def _entries(value: Any) -> list[str]:
+    if value is None or value == "???":
+        raise TailqError("evaluate needs run=<run dir>, run=[a,b] or run=<sweep dir>")
+    if isinstance(value, ListConfig | list | tuple):
+        return [str(v) for v in value]
+    return [str(value)]
+
+
+def run(cfg: DictConfig) -> Path:
+    settings = Settings.from_config(cfg)
+    methods = load_methods(find_runs(_entries(OmegaConf.select(cfg, "run"))), settings.device)
+    metrics = evaluate_methods(methods, settings, cfg.get("dataset"))
+    metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
+    out = new_run_dir(cfg.paths.root, "evaluate", str(cfg.tag))
+    return write_outputs(metrics, out, figures=bool(cfg.figures))

@@ -1,0 +1,131 @@
+"""The interface shared by every quantile model: loss, conditional quantiles, samples."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+from tailq.models.normalizer import Normalizer
+
+__all__ = ["QuantileModel", "pinball_loss", "as_alphas"]
+
+
+def pinball_loss(a: Tensor, pred: Tensor, alpha: Tensor | float) -> Tensor:
+    r"""The pinball (tilted absolute) loss, elementwise.
+
+    .. math:: L_\alpha(a, \hat a) = \max\{\alpha (a - \hat a), (\alpha - 1)(a - \hat a)\}
+
+    Arguments:
+        a: The targets.
+        pred: The predicted :math:`\alpha`-quantiles, broadcastable with ``a``.
+        alpha: The quantile levels, broadcastable with ``a``.
+
+    Example:
+        >>> pinball_loss(torch.tensor([1.0, -1.0]), torch.zeros(2), 0.9)
+        tensor([0.9000, 0.1000])
+    """
+    diff = a - pred
+    return torch.maximum(alpha * diff, (alpha - 1) * diff)
+
+
+def as_alphas(alphas: Tensor | Sequence[float], like: Tensor) -> Tensor:
+    """Quantile levels as a (L,) tensor on ``like``'s device, each strictly inside (0, 1).
+
+    Example:
+        >>> as_alphas([0.05, 0.5], torch.zeros(1))
+        tensor([0.0500, 0.5000])
+    """
+    t = torch.as_tensor(alphas, dtype=like.dtype, device=like.device).reshape(-1)
+    if t.numel() == 0 or not ((t > 0) & (t < 1)).all():
+        raise ValueError(f"quantile levels must lie strictly inside (0, 1), got {t.tolist()}")
+    return t
+
+
+class QuantileModel(nn.Module):
+    """A conditional model of the action distribution :math:`P(a | s)`.
+
+    Inputs and outputs are in physical units; the networks work in units normalised by the
+    train split (``norm``). Action dimension :math:`j > 0` is modelled conditionally on the
+    dimensions before it (longitudinal before lateral).
+
+    Subclasses set ``kind``, store their hyperparameters in ``self.hparams`` and implement
+    :meth:`loss`, :meth:`quantiles` and :meth:`sample`.
+
+    Arguments:
+        n_features: The number of state features :math:`F`.
+        n_actions: The number of action dimensions :math:`D`.
+        norm: The train-split normalisation, with matching sizes.
+    """
+
+    kind: ClassVar[str]
+
+    def __init__(self, n_features: int, n_actions: int, norm: Normalizer) -> None:
+        super().__init__()
+        if n_features < 1 or n_actions < 1:
+            raise ValueError(f"need n_features, n_actions >= 1, got {n_features}, {n_actions}")
+        if (norm.n_features, norm.n_actions) != (n_features, n_actions):
+            raise ValueError(
+                f"normalizer has (F, D) = ({norm.n_features}, {norm.n_actions}), "
+                f"model expects ({n_features}, {n_actions})"
+            )
+        self.n_features = n_features
+        self.n_actions = n_actions
+        self.norm = norm
+        self.hparams: dict[str, Any] = {}
+
+    def loss(self, s: Tensor, a: Tensor) -> Tensor:
+        """The scalar training loss, averaged over the batch (normalised units).
+
+        Arguments:
+            s: The states, with shape :math:`(N, F)`.
+            a: The actions (m/s²), with shape :math:`(N, D)`.
+        """
+        raise NotImplementedError
+
+    def quantiles(
+        self, s: Tensor, alphas: Tensor | Sequence[float], a_cond: Tensor | None = None,
+    ) -> Tensor:
+        """The conditional quantiles (m/s²), with shape :math:`(N, L, D)`.
+
+        Arguments:
+            s: The states, with shape :math:`(N, F)`.
+            alphas: The quantile levels, with shape :math:`(L,)`.
+            a_cond: The conditioning actions, with shape :math:`(N, D)` (or :math:`(N, D - 1)`);
+                dimension :math:`j > 0` is conditional on ``a_cond[:, :j]``. Required when
+                :math:`D > 1` for every model except DGP, whose dimensions are independent.
+        """
+        raise NotImplementedError
+
+    def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Actions (m/s²) drawn from the model, with shape :math:`(N, n, D)`."""
+        raise NotImplementedError
+
+    def config(self) -> dict[str, Any]:
+        """The constructor arguments except ``norm`` (JSON-able), for :func:`build_model`."""
+        return {"n_features": self.n_features, "n_actions": self.n_actions, **self.hparams}
+
+    def _check(self, s: Tensor, a: Tensor | None = None) -> None:
+        if s.dim() != 2 or s.shape[1] != self.n_features:
+            raise ValueError(f"states must have shape (N, {self.n_features}), got {tuple(s.shape)}")
+        if a is not None and (a.dim() != 2 or a.shape != (s.shape[0], self.n_actions)):
+            raise ValueError(
+                f"actions must have shape ({s.shape[0]}, {self.n_actions}), got {tuple(a.shape)}"
+            )
+
+    def _condition(self, s: Tensor, a_cond: Tensor | None) -> Tensor:
+        """Normalised conditioning actions (N, D); zeros where nothing conditions (D = 1)."""
+        n, d = s.shape[0], self.n_actions
+        if a_cond is None:
+            if d > 1:
+                raise ValueError(
+                    f"{self.kind} with {d} action dims needs a_cond: dim j > 0 is conditional "
+                    "on a_cond[:, :j]"
+                )
+            return s.new_zeros(n, d)
+        if a_cond.dim() != 2 or a_cond.shape[0] != n or a_cond.shape[1] not in (d - 1, d):
+            raise ValueError(f"a_cond must have shape ({n}, {d}), got {tuple(a_cond.shape)}")
+        # The last dim conditions nothing, so a (N, D - 1) prefix is padded with any value.
+        return self.norm.actions(torch.nn.functional.pad(a_cond, (0, d - a_cond.shape[1])))

@@ -1,0 +1,182 @@
+"""Conditional autoregressive flows: K stacked monotone transforms with MADE conditioners."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from tailq.models.base import QuantileModel, as_alphas
+from tailq.models.made import MADE
+from tailq.models.nets import mlp
+from tailq.models.normalizer import Normalizer
+from tailq.models.transforms import TRANSFORMERS
+
+__all__ = ["AutoregressiveFlow", "FlowModel"]
+
+
+class AutoregressiveFlow(nn.Module):
+    r"""A conditional autoregressive flow :math:`x = T(z; s)` in normalised units,
+
+    .. math:: x_j = \tau_K(\cdots \tau_1(z_j; \theta_{1j}) \cdots; \theta_{Kj}), \qquad
+        \theta_{kj} = c_{kj}(g(s), x_{<j}),
+
+    with a state embedding :math:`g` (an MLP) shared by the :math:`K` MADE conditioners
+    :math:`c_k`. Every conditioner sees the data prefix :math:`x_{<j}`; with the fixed order
+    (longitudinal, lateral) the intermediate prefixes are bijections of it, so nothing is lost,
+    and with :math:`x_{<j}` given, :math:`z_j \mapsto x_j` is one strictly increasing map whose
+    parameters come from a single conditioner pass: conditional quantiles need no inversion.
+
+    Arguments:
+        n_features: The number of state features :math:`F`.
+        n_dims: The number of action dimensions :math:`D`.
+        transformer: ``"affine"`` or ``"nlsq"``.
+        n_transforms: The number of stacked transforms :math:`K`.
+        hidden: The hidden width of the embedding :math:`g`.
+        depth: The number of hidden ReLU layers of :math:`g`.
+        context: The size of the embedding :math:`g(s)`.
+        made_hidden: The hidden width of each MADE.
+        made_depth: The number of hidden layers of each MADE.
+
+    Example:
+        >>> flow = AutoregressiveFlow(5, 2, "nlsq", n_transforms=2, hidden=8, depth=1)
+        >>> s, x = torch.randn(3, 5), torch.randn(3, 2)
+        >>> theta = flow.params(s, x)
+        >>> z, ladj = flow.inverse(x, theta)
+        >>> bool(torch.allclose(flow.forward(z, theta)[0], x, atol=1e-5))
+        True
+    """
+
+    def __init__(
+        self,
+        n_features: int,
+        n_dims: int,
+        transformer: str = "nlsq",
+        n_transforms: int = 4,
+        hidden: int = 64,
+        depth: int = 4,
+        context: int = 32,
+        made_hidden: int = 64,
+        made_depth: int = 2,
+    ) -> None:
+        super().__init__()
+        if transformer not in TRANSFORMERS:
+            raise ValueError(
+                f"unknown transformer {transformer!r}; known: {', '.join(TRANSFORMERS)}"
+            )
+        if n_transforms < 1:
+            raise ValueError(f"need n_transforms >= 1, got {n_transforms}")
+        self.n_dims = n_dims
+        self.transformer = TRANSFORMERS[transformer]()
+        self.embed = mlp(n_features, context, hidden, depth)
+        self.conditioners = nn.ModuleList(
+            MADE(context, n_dims, self.transformer.n_params, made_hidden, made_depth)
+            for _ in range(n_transforms)
+        )
+
+    def params(self, s: Tensor, x: Tensor) -> Tensor:
+        """Transform parameters (K, N, D, P) for normalised states (N, F) and prefixes (N, D)."""
+        h = self.embed(s)  # (N, C)
+        return torch.stack([c(h, x) for c in self.conditioners])
+
+    def forward(self, z: Tensor, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """The map :math:`z \\mapsto x` and :math:`\\log |dx_j/dz_j|`, both shaped like ``z``.
+
+        ``theta[k]`` (N, ..., D, P) broadcasts against ``z`` (N, ..., D).
+        """
+        ladj = torch.zeros_like(z)
+        for theta_k in theta:
+            z, ladj_k = self.transformer.forward(z, theta_k)
+            ladj = ladj + ladj_k
+        return z, ladj
+
+    def inverse(self, x: Tensor, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """The map :math:`x \\mapsto z` and :math:`\\log |dz_j/dx_j|`, both shaped like ``x``."""
+        ladj = torch.zeros_like(x)
+        for theta_k in theta.flip(0):
+            x, ladj_k = self.transformer.inverse(x, theta_k)
+            ladj = ladj + ladj_k
+        return x, ladj
+
+    def log_prob(self, s: Tensor, x: Tensor) -> Tensor:
+        """The log-density (N,) of normalised actions under a standard normal base.
+
+        The Jacobian of :math:`x \\mapsto z` is triangular, so its log-det is the sum of the
+        per-dim log-slopes.
+        """
+        z, ladj = self.inverse(x, self.params(s, x))
+        return (-0.5 * z.square() - 0.5 * math.log(2 * math.pi) + ladj).sum(-1)
+
+    def generate(self, s: Tensor, z: Tensor) -> Tensor:
+        """Normalised actions (N, D) from base variables (N, D), one dimension at a time."""
+        x = torch.zeros_like(z)
+        h = self.embed(s)
+        for j in range(self.n_dims):
+            theta = torch.stack([c(h, x) for c in self.conditioners])[:, :, j]  # (K, N, P)
+            x_j, _ = self.forward(z[:, j], theta)
+            # Out of place, so that samples stay differentiable through later conditioners.
+            x = torch.cat([x[:, :j], x_j[:, None], x[:, j + 1 :]], dim=-1)
+        return x
+
+
+class FlowModel(QuantileModel):
+    r"""A quantile model backed by an :class:`AutoregressiveFlow`; ANF and AQF differ only in
+    the training loss.
+
+    The conditional :math:`\alpha`-quantile of dimension :math:`j` is
+    :math:`T_j(\Phi^{-1}(\alpha); s, a_{<j})`, exact because :math:`T_j` is strictly
+    increasing in :math:`z_j` and :math:`z_j \sim \mathcal N(0, 1)` independently of
+    :math:`z_{<j}` (equivalently, :math:`\alpha \sim U(0, 1)` mapped by :math:`\Phi^{-1}`).
+    """
+
+    def __init__(
+        self,
+        n_features: int,
+        n_actions: int,
+        norm: Normalizer,
+        transformer: str = "nlsq",
+        n_transforms: int = 4,
+        hidden: int = 64,
+        depth: int = 4,
+        context: int = 32,
+        made_hidden: int = 64,
+        made_depth: int = 2,
+    ) -> None:
+        super().__init__(n_features, n_actions, norm)
+        self.hparams = {
+            "transformer": transformer, "n_transforms": n_transforms, "hidden": hidden,
+            "depth": depth, "context": context, "made_hidden": made_hidden,
+            "made_depth": made_depth,
+        }
+        self.flow = AutoregressiveFlow(n_features, n_actions, **self.hparams)
+
+    def normalised_quantiles(self, s: Tensor, alphas: Tensor, x_cond: Tensor) -> Tensor:
+        """Normalised quantiles (N, M, D) at levels ``alphas`` (N, M, D) or (M, D), given the
+        normalised prefixes ``x_cond`` (N, D) (dim j reads x_cond[:, :j])."""
+        theta = self.flow.params(self.norm.features(s), x_cond)[:, :, None]  # (K, N, 1, D, P)
+        z = torch.special.ndtri(alphas).expand(s.shape[0], *alphas.shape[-2:])
+        return self.flow.forward(z, theta)[0]
+
+    def quantiles(
+        self, s: Tensor, alphas: Tensor | Sequence[float], a_cond: Tensor | None = None,
+    ) -> Tensor:
+        self._check(s)
+        levels = as_alphas(alphas, s)[:, None].expand(-1, self.n_actions)  # (L, D)
+        x = self.normalised_quantiles(s, levels, self._condition(s, a_cond))
+        return self.norm.physical_actions(x)
+
+    def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        self._check(s)
+        rows = s.shape[0]
+        z = torch.randn(rows * n, self.n_actions, generator=generator, device=s.device,
+                        dtype=s.dtype)
+        x = self.flow.generate(self.norm.features(s).repeat_interleave(n, dim=0), z)
+        return self.norm.physical_actions(x).reshape(rows, n, self.n_actions)
+
+    def log_prob(self, s: Tensor, a: Tensor) -> Tensor:
+        """The log-density (N,) of physical actions (per m/s² per dim)."""
+        self._check(s, a)
+        return self.flow.log_prob(self.norm.features(s), self.norm.actions(a)) - (
+            self.norm.action_std.log().sum())

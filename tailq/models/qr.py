@@ -1,0 +1,196 @@
+"""Quantile regression (QR): one network per quantile level, trained by the pinball loss."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from tailq.models.base import QuantileModel, as_alphas, pinball_loss
+from tailq.models.nets import StackedMLP, mlp
+from tailq.models.normalizer import Normalizer
+from tailq.models.registry import register
+
+__all__ = ["QR", "DEFAULT_LEVELS"]
+
+DEFAULT_LEVELS = (0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999)
+
+
+def _cumulative_levels(raw: Tensor, median: int) -> Tensor:
+    """Strictly increasing quantiles (N, L) from raw outputs (N, L): the median output plus
+    cumulative positive increments above it and below it."""
+    centre = raw[:, median : median + 1]  # (N, 1)
+    up = centre + F.softplus(raw[:, median + 1 :]).cumsum(-1)
+    down = centre - F.softplus(raw[:, :median]).flip(-1).cumsum(-1).flip(-1)
+    return torch.cat([down, centre, up], dim=-1)
+
+
+@register
+class QR(QuantileModel):
+    r"""Neural quantile regression at fixed levels :math:`\alpha_1 < \dots < \alpha_L`.
+
+    By default each level (and each action dimension) has its own MLP, as in the paper; the
+    :math:`L` networks of a dimension are stacked and evaluated in one batched pass, and the
+    loss is the sum over levels of each level's mean pinball loss, so network :math:`l`
+    learns from level :math:`l` alone. Dimension :math:`j > 0` is regressed on
+    :math:`(s, a_{<j})`: the lateral quantile is conditional on the longitudinal action.
+
+    With ``noncrossing=True`` a dimension has one shared MLP with :math:`L` outputs, read as the
+    median plus cumulative softplus increments, so the levels can never cross.
+
+    Arguments:
+        n_features: The number of state features :math:`F`.
+        n_actions: The number of action dimensions :math:`D`.
+        norm: The train-split normalisation.
+        levels: The quantile levels, distinct and inside (0, 1); sorted on construction.
+        hidden: The hidden width of each MLP.
+        depth: The number of hidden ReLU layers of each MLP.
+        noncrossing: Share one MLP across the levels and guarantee monotone quantiles.
+
+    Example:
+        >>> from tailq.models.normalizer import Normalizer
+        >>> norm = Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0])
+        >>> model = QR(5, 1, norm, levels=[0.1, 0.5, 0.9], hidden=8, depth=1)
+        >>> model.per_level_loss(torch.randn(4, 5), torch.randn(4, 1)).shape
+        torch.Size([3])
+        >>> model.quantiles(torch.zeros(2, 5), [0.9, 0.1]).shape
+        torch.Size([2, 2, 1])
+    """
+
+    kind = "qr"
+    levels: Tensor
+
+    def __init__(
+        self,
+        n_features: int,
+        n_actions: int,
+        norm: Normalizer,
+        levels: Sequence[float] = DEFAULT_LEVELS,
+        hidden: int = 64,
+        depth: int = 4,
+        noncrossing: bool = False,
+    ) -> None:
+        super().__init__(n_features, n_actions, norm)
+        sorted_levels = sorted(float(x) for x in levels)
+        if len(set(sorted_levels)) != len(sorted_levels):
+            raise ValueError(f"QR levels must be distinct, got {list(levels)}")
+        self.register_buffer("levels", as_alphas(sorted_levels, torch.zeros(())))
+        self.hparams = {
+            "levels": sorted_levels, "hidden": hidden, "depth": depth, "noncrossing": noncrossing,
+        }
+        n_levels = len(sorted_levels)
+        self.median = min(range(n_levels), key=lambda i: abs(sorted_levels[i] - 0.5))
+        # Dimension j sees the state and the actions before it.
+        self.nets = nn.ModuleList(
+            mlp(n_features + j, n_levels, hidden, depth) if noncrossing
+            else StackedMLP(n_levels, n_features + j, 1, hidden, depth)
+            for j in range(n_actions)
+        )
+
+    @property
+    def noncrossing(self) -> bool:
+        return self.hparams["noncrossing"]
+
+    def _dim_levels(self, j: int, s_n: Tensor, x_cond: Tensor) -> Tensor:
+        """Normalised quantiles (N, L) of dim j at every level, given x_cond[:, :j]."""
+        inputs = torch.cat([s_n, x_cond[:, :j]], dim=-1)  # (N, F + j)
+        if self.noncrossing:
+            return _cumulative_levels(self.nets[j](inputs), self.median)
+        return self.nets[j](inputs)[..., 0].T  # (L, N) -> (N, L)
+
+    def _levels_normalised(self, s: Tensor, x_cond: Tensor) -> Tensor:
+        """Normalised quantiles (N, L, D) at every level, dim j given x_cond[:, :j]."""
+        s_n = self.norm.features(s)
+        return torch.stack([self._dim_levels(j, s_n, x_cond) for j in range(self.n_actions)], -1)
+
+    def per_level_loss(self, s: Tensor, a: Tensor) -> Tensor:
+        """Each level's mean pinball loss (normalised units), summed over dims, shape (L,).
+
+        The normalised loss is the physical one divided by the train std of each dim, so it has
+        the same minimiser; per-level values let a trainer early-stop each level separately.
+        """
+        self._check(s, a)
+        x = self.norm.actions(a)  # (N, D)
+        q = self._levels_normalised(s, x)  # (N, L, D)
+        loss = pinball_loss(x[:, None], q, self.levels[:, None])  # (N, L, D)
+        return loss.mean(0).sum(-1)
+
+    def loss(self, s: Tensor, a: Tensor) -> Tensor:
+        """The sum over levels of :meth:`per_level_loss`."""
+        return self.per_level_loss(s, a).sum()
+
+    def _level_index(self, alphas: Tensor) -> Tensor:
+        match = torch.isclose(alphas[:, None], self.levels[None], rtol=0.0, atol=1e-9)  # (L', L)
+        if not match.any(-1).all():
+            missing = alphas[~match.any(-1)].tolist()
+            raise ValueError(
+                f"QR predicts only the levels it was trained for, {self.levels.tolist()}; "
+                f"not {missing}"
+            )
+        return match.float().argmax(-1)
+
+    def quantiles(
+        self, s: Tensor, alphas: Tensor | Sequence[float], a_cond: Tensor | None = None,
+    ) -> Tensor:
+        """Quantiles (N, L, D) at ``alphas``, which must be among the model's ``levels``."""
+        self._check(s)
+        index = self._level_index(as_alphas(alphas, self.levels))
+        q = self._levels_normalised(s, self._condition(s, a_cond))
+        return self.norm.physical_actions(q[:, index])
+
+    @torch.no_grad()
+    def crossing_rate(self, s: Tensor, a_cond: Tensor | None = None) -> float:
+        """The fraction of rows whose quantiles decrease somewhere across the sorted levels."""
+        q = self.quantiles(s, self.levels, a_cond)  # (N, L, D)
+        return (q.diff(dim=1) < 0).any(-1).any(-1).float().mean().item()
+
+    def _interpolate(self, q: Tensor, u: Tensor) -> Tensor:
+        """Piecewise-linear quantile function through sorted (N, L) knots, at u (N, n)."""
+        levels = self.levels
+        hi = torch.searchsorted(levels, u.contiguous()).clamp(1, len(levels) - 1)  # (N, n)
+        lo = hi - 1
+        # Flat beyond the outer levels: QR knows nothing about the tails past them.
+        t = ((u - levels[lo]) / (levels[hi] - levels[lo])).clamp(0.0, 1.0)
+        q_lo, q_hi = q.gather(1, lo), q.gather(1, hi)
+        return q_lo + t * (q_hi - q_lo)
+
+    @torch.no_grad()
+    def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Draws by inverse transform through the interpolated quantiles, dim by dim.
+
+        Crossed quantiles are sorted first (monotone rearrangement), and the quantile function
+        is flat beyond the outer levels, so samples never leave [q(α_1), q(α_L)].
+        """
+        self._check(s)
+        rows, d = s.shape[0], self.n_actions
+        s_rep = s.repeat_interleave(n, dim=0)  # (N n, F)
+        x = s.new_zeros(rows * n, d)  # (N n, D)
+        u = torch.rand(rows * n, d, generator=generator, device=s.device, dtype=s.dtype)
+        s_n = self.norm.features(s_rep)
+        for j in range(d):
+            q = self._dim_levels(j, s_n, x).sort(-1).values  # (N n, L)
+            x[:, j] = self._interpolate(q, u[:, j : j + 1])[:, 0]
+        return self.norm.physical_actions(x).reshape(rows, n, d)
+
+    def level_state(self, level: int) -> dict[str, Tensor]:
+        """A copy of the parameters of level index ``level`` (all dims), e.g. its best state."""
+        self._require_independent()
+        return {
+            f"{j}.{name}": value
+            for j, net in enumerate(self.nets) for name, value in net.member_state(level).items()
+        }
+
+    def load_level_state(self, level: int, state: dict[str, Tensor]) -> None:
+        """Restore level index ``level`` from :meth:`level_state`; other levels are untouched."""
+        self._require_independent()
+        for j, net in enumerate(self.nets):
+            prefix = f"{j}."
+            net.load_member_state(level, {
+                k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)
+            })
+
+    def _require_independent(self) -> None:
+        if self.noncrossing:
+            raise ValueError("noncrossing QR shares its network across levels; no level state")

@@ -1,0 +1,85 @@
+"""The model registry, and checkpoints that rebuild any model from its kind and config."""
+
+from __future__ import annotations
+
+import inspect
+import io
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tailq.errors import TailqError
+from tailq.models.base import QuantileModel
+from tailq.models.normalizer import Normalizer
+from tailq.runs import atomic_write_bytes
+
+__all__ = ["MODELS", "register", "build_model", "save_model", "load_model"]
+
+MODELS: dict[str, type[QuantileModel]] = {}
+
+
+def register(cls: type[QuantileModel]) -> type[QuantileModel]:
+    """Class decorator adding a model to :data:`MODELS` under its ``kind``."""
+    MODELS[cls.kind] = cls
+    return cls
+
+
+def build_model(
+    kind: str, n_features: int, n_actions: int, norm: Normalizer, **hparams: Any,
+) -> QuantileModel:
+    """A new model of the given kind (``"qr"``, ``"dgp"``, ``"anf"`` or ``"aqf"``).
+
+    Unknown kinds and hyperparameters are user errors (:class:`TailqError`), so that a typo in
+    a config fails with one clear line.
+
+    Example:
+        >>> norm = Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0])
+        >>> build_model("dgp", 5, 1, norm, hidden=8, depth=1).config()
+        {'n_features': 5, 'n_actions': 1, 'hidden': 8, 'depth': 1}
+    """
+    if kind not in MODELS:
+        raise TailqError(f"unknown model kind {kind!r}; known: {', '.join(sorted(MODELS))}")
+    cls = MODELS[kind]
+    accepted = set(inspect.signature(cls.__init__).parameters) - {"self", "norm"}
+    unknown = sorted(set(hparams) - accepted)
+    if unknown:
+        raise TailqError(
+            f"unknown hyperparameters {unknown} for model {kind!r}; accepted: "
+            f"{', '.join(sorted(accepted - {'n_features', 'n_actions'}))}"
+        )
+    return cls(n_features, n_actions, norm, **hparams)
+
+
+def save_model(model: QuantileModel, path: str | Path) -> Path:
+    """Write ``model`` to ``path`` atomically (a temporary file, then a rename)."""
+    buffer = io.BytesIO()
+    torch.save({
+        "kind": model.kind,
+        "config": model.config(),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "norm": model.norm.to_dict(),
+    }, buffer)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> QuantileModel:
+    """Rebuild a model written by :func:`save_model`, in evaluation mode.
+
+    Example:
+        >>> import tempfile
+        >>> norm = Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0])
+        >>> model = build_model("dgp", 5, 1, norm, hidden=8, depth=1)
+        >>> path = save_model(model, Path(tempfile.mkdtemp()) / "model.pt")
+        >>> s = torch.randn(3, 5)
+        >>> torch.equal(load_model(path).quantiles(s, [0.1]), model.quantiles(s, [0.1]))
+        True
+    """
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    config = dict(ckpt["config"])
+    model = build_model(
+        ckpt["kind"], config.pop("n_features"), config.pop("n_actions"),
+        Normalizer.from_dict(ckpt["norm"]), **config,
+    )
+    model.load_state_dict(ckpt["state_dict"])
+    return model.eval()

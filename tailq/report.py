@@ -1,0 +1,91 @@
+"""``tailq report``: side-by-side tables and figures of several runs or evaluations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from tailq.errors import TailqError
+from tailq.evaluate import SCHEMA_VERSION, evaluate_methods, find_runs, load_methods, write_outputs
+from tailq.runs import new_run_dir, provenance
+from tailq.scoring import Settings
+
+__all__ = ["read_metrics", "merge_metrics", "collect", "run"]
+
+
+def read_metrics(eval_dir: str | Path) -> dict:
+    """An evaluation's metrics.json, checked against the schema version."""
+    path = Path(eval_dir) / "metrics.json"
+    try:
+        metrics = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise TailqError(f"{path}: unreadable metrics ({err})") from None
+    if metrics.get("schema_version") != SCHEMA_VERSION:
+        raise TailqError(f"{path}: schema_version {metrics.get('schema_version')} is not"
+                         f" {SCHEMA_VERSION}; evaluate the runs again")
+    return metrics
+
+
+def merge_metrics(parts: list[dict]) -> dict:
+    """One metrics dict from several: a run scored twice on one dataset keeps its last score,
+    display names are made unique, oracles are kept once per dataset.
+
+    Example:
+        >>> a = {"levels": [0.5], "methods": [{"name": "QR", "run": "r1", "dataset": "d"}]}
+        >>> b = {"levels": [0.1], "methods": [{"name": "QR", "run": "r2", "dataset": "d"}]}
+        >>> merged = merge_metrics([a, b])
+        >>> [m["name"] for m in merged["methods"]], merged["levels"]
+        (['QR [r1]', 'QR [r2]'], [0.1, 0.5])
+    """
+    methods: dict[tuple, dict] = {}
+    oracles: dict[str, dict] = {}
+    for part in parts:
+        for m in part["methods"]:
+            methods[(m.get("run") or m["name"], m["dataset"])] = dict(m)
+        for o in part.get("oracle", []):
+            oracles[o["dataset"]] = o
+    counts: dict[str, int] = {}
+    for m in methods.values():
+        counts[m["name"]] = counts.get(m["name"], 0) + 1
+    for m in methods.values():
+        if counts[m["name"]] > 1 and m.get("run"):
+            m["name"] = f"{m['name']} [{Path(m['run']).name}]"
+    first = parts[0] if parts else {}
+    return {
+        **{k: v for k, v in first.items() if k not in ("methods", "oracle", "differences")},
+        **provenance(), "kind": "tailq.report",
+        "levels": sorted({float(x) for p in parts for x in p.get("levels", [])}),
+        "methods": list(methods.values()), "oracle": list(oracles.values()),
+        "differences": [d for p in parts for d in p.get("differences", [])],
+    }
+
+
+def collect(entries: list[str], settings: Settings, dataset: str | None = None) -> dict:
+    """Merged metrics of eval dirs as they are, plus training runs evaluated now (once)."""
+    parts, runs = [], []
+    for entry in map(Path, entries):
+        if (entry / "metrics.json").is_file():
+            parts.append(read_metrics(entry) | {"source": str(entry.resolve())})
+        else:
+            runs += [r for r in find_runs(entry) if r not in runs]
+    if runs:
+        parts.append(evaluate_methods(load_methods(runs, settings.device), settings, dataset))
+    return merge_metrics(parts) | {"sources": [p.get("source", "evaluated by report")
+                                               for p in parts]}
+
+
+def _entries(value: Any) -> list[str]:
+    if value is None or value == "???":
+        raise TailqError("report needs runs=[a,b,...] (eval dirs, run dirs or sweep dirs)")
+    return [str(v) for v in value] if isinstance(value, ListConfig | list) else [str(value)]
+
+
+def run(cfg: DictConfig) -> Path:
+    settings = Settings.from_config(cfg)
+    metrics = collect(_entries(OmegaConf.select(cfg, "runs")), settings, cfg.get("dataset"))
+    metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
+    out = new_run_dir(cfg.paths.root, "report", str(cfg.tag))
+    return write_outputs(metrics, out, figures=bool(cfg.figures))

@@ -1,0 +1,190 @@
+"""``tailq rollout``: closed-loop follower rollouts of a trained run, metrics and figures."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from omegaconf import DictConfig, OmegaConf
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from tailq.data.dataset import load_prepared
+from tailq.errors import TailqError
+from tailq.rollout.batched import simulate_batched
+from tailq.rollout.highway import simulate_highway
+from tailq.rollout.metrics import final_quantile_metrics, rollout_metrics, summarise
+from tailq.rollout.plots import plot_scenario, plot_summary
+from tailq.rollout.policies import IDMPolicy, QuantilePolicy, SampledPolicy
+from tailq.rollout.scenarios import held_out_scenarios
+from tailq.rollout.trajectories import concat_rollouts, log_rollouts
+from tailq.runs import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    new_run_dir,
+    provenance,
+)
+
+__all__ = ["ENGINES", "run"]
+
+ENGINES = {"batched": simulate_batched, "highway_env": simulate_highway}
+MODES = ("fixed", "sample", "both")
+
+
+def _training_run(path: Path) -> dict:
+    if not ((path / "summary.json").is_file() and (path / "model.pt").is_file()):
+        raise TailqError(f"{path}: not a training run (needs summary.json and model.pt);"
+                         " pass run=<a tailq train output directory>")
+    return json.loads((path / "summary.json").read_text(encoding="utf-8"))
+
+
+def _check_levels(model, alphas: list[float]) -> None:
+    """Fixed levels must be strictly inside (0, 1), and trained levels for QR."""
+    bad = [a for a in alphas if not 0.0 < a < 1.0]
+    if bad:
+        raise TailqError(f"rollout.alphas must lie strictly inside (0, 1), got {bad}")
+    levels = getattr(model, "levels", None)
+    if levels is not None:
+        trained = [float(x) for x in levels.tolist()]
+        missing = [a for a in alphas if not any(math.isclose(a, t, abs_tol=1e-6)
+                                                for t in trained)]
+        if missing:
+            raise TailqError(f"rollout.alphas {missing} are not among the levels the"
+                             f" {model.kind.upper()} run was trained for, {trained}")
+
+
+def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int) -> list[tuple]:
+    """(policy, scenario index, alpha, sample) of every batch of rollouts to simulate."""
+    r = cfg.rollout
+    if r.policy not in ("model", "idm"):
+        raise TailqError(f"unknown rollout.policy {r.policy!r}; use model or idm")
+    if r.mode not in MODES:
+        raise TailqError(f"unknown rollout.mode {r.mode!r}; use one of {', '.join(MODES)}")
+    arms, scenarios = [], np.arange(n)
+    if r.policy == "model":
+        from tailq.models import load_model
+
+        model = load_model(run_dir / "model.pt")
+        name = str(summary.get("name") or model.kind.upper())
+        alphas = [float(a) for a in r.alphas]
+        if r.mode in ("fixed", "both"):
+            _check_levels(model, alphas)
+            alpha = np.tile(alphas, n)
+            arms.append((QuantilePolicy(model, alpha, name), np.repeat(scenarios, len(alphas)),
+                         alpha, None))
+        if r.mode in ("sample", "both"):
+            k = int(r.samples)
+            if k < 1:
+                raise TailqError("rollout.samples must be >= 1")
+            arms.append((SampledPolicy(model, int(r.seed), f"{name}-sampled"),
+                         np.repeat(scenarios, k), None, np.tile(np.arange(k), n)))
+    if r.policy == "idm" or r.baseline_idm:
+        arms.append((IDMPolicy(**OmegaConf.to_container(r.idm), name="IDM"), scenarios, None,
+                     None))
+    return arms
+
+
+def _parquet(frame: pd.DataFrame, path: Path) -> None:
+    buffer = io.BytesIO()
+    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), buffer, compression="zstd")
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _clean(obj):
+    """JSON-safe: NaN and infinities become null."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer | np.bool_):
+        return obj.item()
+    return obj
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def _print(summary: list[dict]) -> None:
+    table = Table(title="rollout summary")
+    for col in ("policy", "alpha", "rollouts", "collision", "min DHW", "THW<0.5", "ADE", "FDE"):
+        table.add_column(col, justify="right")
+    for r in summary:
+        table.add_row(r["policy"], _fmt(r["alpha"]), str(r["rollouts"]), _fmt(r["collision_rate"]),
+                      _fmt(r["min_dhw_mean"]), _fmt(r["thw_low_share_mean"]), _fmt(r["ade_mean"]),
+                      _fmt(r["fde_mean"]))
+    Console().print(table)
+
+
+def run(cfg: DictConfig) -> Path:
+    """Roll out the run ``cfg.run`` on test-split scenarios; returns the new output directory."""
+    r = cfg.rollout
+    if r.engine not in ENGINES:
+        raise TailqError(f"unknown rollout.engine {r.engine!r}; use {' or '.join(ENGINES)}")
+    if cfg.run in (None, "???"):
+        raise TailqError("rollout needs run=<training run directory>")
+    run_dir = Path(str(cfg.run))
+    summary = _training_run(run_dir)
+    prepared = load_prepared(summary["dataset"])
+    sc = held_out_scenarios(prepared, float(r.duration), int(r.scenarios), int(r.seed))
+    arms = _arms(cfg, run_dir, summary, sc.count)
+
+    simulate, results = ENGINES[str(r.engine)], []
+    with Progress(TextColumn("rollout {task.description}"), BarColumn(),
+                  TextColumn("{task.completed:,}/{task.total:,} scenario-steps"),
+                  TimeRemainingColumn(), console=Console(stderr=True), transient=True,
+                  disable=not bool(cfg.progress)) as bar:
+        for policy, scenario, alpha, sample in arms:
+            task = bar.add_task(policy.name, total=len(scenario) * sc.steps)
+            results.append(simulate(sc, policy, scenario, feature_set=prepared.feature_set,
+                                    alpha=alpha, sample=sample,
+                                    on_step=lambda m, t=task: bar.advance(t, m)))
+    results.append(log_rollouts(sc))
+
+    per_rollout = pd.concat([rollout_metrics(ro, sc) for ro in results], ignore_index=True)
+    table = summarise(per_rollout)
+    sampled = per_rollout[per_rollout["policy"].str.endswith("-sampled")]
+    fixed = per_rollout[per_rollout["alpha"].notna()]
+    metrics = {
+        **provenance(),
+        "run": str(run_dir.resolve()), "model": summary.get("name"),
+        "dataset": str(prepared.path), "engine": str(r.engine), "scenarios": sc.count,
+        "duration_s": sc.steps * sc.dt, "steps": sc.steps, "frame_rate": sc.frame_rate,
+        "dhw_definition": sc.dhw_definition,
+        "collision_rule": "net gap <= 0 ends the follower's episode at that step",
+        "summary": table,
+        "final_position_quantiles": final_quantile_metrics(
+            sampled, fixed if len(fixed) else None, sc, [float(a) for a in r.alphas])
+        if len(sampled) else None,
+        "per_scenario": per_rollout[~per_rollout["policy"].str.endswith("-sampled")].drop(
+            columns=["sample"]).to_dict(orient="records"),
+    }
+
+    tag = str(r.tag) if r.get("tag") else f"{summary.get('name', 'model')}-{r.policy}-{r.mode}"
+    out = new_run_dir(cfg.paths.root, "rollout", tag)
+    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    _parquet(sc.table, out / "scenarios.parquet")
+    trajectories = concat_rollouts(results)
+    _parquet(trajectories, out / "trajectories.parquet")
+    _parquet(per_rollout, out / "rollout_metrics.parquet")
+    atomic_write_json(out / "metrics.json", _clean(metrics))
+    name = summary.get("name") or "model"
+    for i in range(min(int(r.plot_scenarios), sc.count)):
+        rec, fol, lead = (int(sc.table[c].iloc[i]) for c in ("recording_id", "follower_id",
+                                                               "leader_id"))
+        plot_scenario(trajectories, i, f"{name}: recording {rec}, follower {fol} behind {lead}",
+                      out / "figures" / f"scenario_{i:03d}.png")
+    plot_summary(table, f"{name}: {sc.count} scenarios, {sc.steps * sc.dt:g} s",
+                 out / "figures" / "summary.png")
+    _print(table)
+    return out

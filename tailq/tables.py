@@ -1,0 +1,277 @@
+"""Result tables in the paper's layout (methods x levels, best in bold) as csv, md, tex, rich."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table as RichTable
+
+from tailq.runs import atomic_write_text
+
+__all__ = [
+    "METHOD_ORDER",
+    "Table",
+    "order_methods",
+    "feature_sets",
+    "loss_tables",
+    "summary_table",
+    "to_csv",
+    "to_markdown",
+    "to_latex",
+    "to_rich",
+    "write_tables",
+    "print_tables",
+]
+
+# The paper's method order (Tables I/II); any other name follows, in its given order.
+METHOD_ORDER = ("QR", "DGP", "ANF-affine", "ANF-nlsq", "AQF-affine", "AQF-nlsq")
+_ROMAN = {"1d": "I", "2d": "II"}
+
+
+@dataclass
+class Table:
+    """Rows of named values under common columns; ``best`` marks the minimum of each column.
+
+    ``extra`` rows (the oracle) are shown below the methods and never compete for bold.
+    """
+
+    title: str
+    name: str  # short id: csv ``table`` column, tex label, file-safe
+    columns: list[str]
+    rows: list[tuple[str, list[float | None]]]
+    extra: list[tuple[str, list[float | None]]] = field(default_factory=list)
+    fmt: str = "{:.6f}"
+    best: str | None = "min"  # None: no bold
+    detail: bool = False  # per-dim tables: files only, not the terminal
+
+    def cell(self, x: float | None) -> str:
+        return "–" if x is None else self.fmt.format(x)
+
+    def bold(self) -> list[list[bool]]:
+        """Per row and column, whether the value equals the column's best as displayed.
+
+        Example:
+            >>> Table("t", "t", ["a", "b"], [("x", [1.0, None]), ("y", [0.5, 2.0])]).bold()
+            [[False, False], [True, True]]
+        """
+        marks = [[False] * len(self.columns) for _ in self.rows]
+        if self.best is None:
+            return marks
+        for c in range(len(self.columns)):
+            values = [(r, v[c]) for r, (_, v) in enumerate(self.rows) if v[c] is not None]
+            if not values:
+                continue
+            best = self.cell(min(v for _, v in values))
+            for r, v in values:
+                marks[r][c] = self.cell(v) == best
+        return marks
+
+
+def order_methods(names: Sequence[str]) -> list[str]:
+    """``names`` in the paper's order (case-insensitive), unknown names last in given order.
+
+    Example:
+        >>> order_methods(["mine", "aqf-nlsq", "DGP", "QR"])
+        ['QR', 'DGP', 'aqf-nlsq', 'mine']
+    """
+    rank = {m.lower(): i for i, m in enumerate(METHOD_ORDER)}
+
+    def key(item: tuple[int, str]) -> tuple[int, int]:
+        base = item[1].split(" [")[0].lower()  # "QR [run-dir]" sorts as QR
+        return rank.get(base, len(rank)), item[0]
+
+    return [n for _, n in sorted(enumerate(names), key=key)]
+
+
+def feature_sets(metrics: dict) -> list[str]:
+    """The feature sets present, 1d before 2d."""
+    return sorted({m["feature_set"] for m in metrics["methods"]})
+
+
+def _methods(metrics: dict, feature_set: str) -> list[dict]:
+    entries = {m["name"]: m for m in metrics["methods"] if m["feature_set"] == feature_set}
+    return [entries[n] for n in order_methods(list(entries))]
+
+
+def _oracles(metrics: dict, feature_set: str) -> list[dict]:
+    found = [o for o in metrics.get("oracle", []) if o["feature_set"] == feature_set]
+    return [o | {"label": "oracle" if len(found) == 1 else f"oracle ({o['fingerprint'][:8]})"}
+            for o in found]
+
+
+def _columns(entries: Sequence[dict]) -> list[str]:
+    levels = sorted({float(k) for e in entries for k in e["pinball"]})
+    return [f"{x:g}" for x in levels]
+
+
+def _value(d: dict | None, key: str) -> float | None:
+    item = (d or {}).get(key)
+    return item.get("value") if isinstance(item, dict) else item
+
+
+def loss_tables(metrics: dict, feature_set: str) -> list[Table]:
+    """Table I (1d) or II (2d): mean pinball loss per level (2d: averaged over dims, then each
+    dim), and the model/oracle loss ratio when the dataset has an oracle."""
+    methods, oracles = _methods(metrics, feature_set), _oracles(metrics, feature_set)
+    if not methods:
+        return []
+    cols = _columns(methods)
+    roman = _ROMAN.get(feature_set, feature_set)
+    actions = methods[0]["actions"]
+
+    def rows(get: Callable[[dict], dict | None], entries: Sequence[dict], label: str = "name"):
+        return [(e.get(label, e["name"]), [_value(get(e), c) for c in cols]) for e in entries]
+
+    avg = " (averaged over " + ", ".join(actions) + ")" if len(actions) > 1 else ""
+    tables = [Table(f"Table {roman}: pinball loss (m/s²), {feature_set}{avg}",
+                    f"pinball-{feature_set}", cols, rows(lambda e: e["pinball"], methods),
+                    rows(lambda e: e["pinball"], oracles, "label"))]
+    if len(actions) > 1:
+        for a in actions:
+            tables.append(Table(
+                f"Table {roman} ({a}): pinball loss (m/s²), {feature_set}",
+                f"pinball-{feature_set}-{a}", cols,
+                rows(lambda e, a=a: e["pinball_per_dim"].get(a), methods),
+                rows(lambda e, a=a: e["pinball_per_dim"].get(a), oracles, "label"),
+                detail=True))
+    if oracles and any(m.get("oracle_ratio") for m in methods):
+        tables.append(Table(
+            f"Table {roman} (ratio): pinball loss / oracle pinball loss, {feature_set}, "
+            "override rows excluded", f"ratio-{feature_set}", cols,
+            rows(lambda e: e.get("oracle_ratio"), methods), fmt="{:.3f}"))
+    return tables
+
+
+def summary_table(metrics: dict, feature_set: str) -> Table | None:
+    """CRPS, crossing rate, worst coverage error and central interval coverage/width."""
+    methods = _methods(metrics, feature_set)
+    if not methods:
+        return None
+    labels = list(metrics.get("intervals", {}))
+    cols = ["CRPS", "crossing", "max |cov err|"] + [
+        f"{lab} {what}" for lab in labels for what in ("cov", "width")]
+    rows = []
+    for m in methods:
+        errors = [abs(c["error"]) for c in m["coverage"].values() if c["error"] is not None]
+        values: list[float | None] = [_value(m, "crps"), m["crossing_rate"],
+                                      max(errors) if errors else None]
+        for lab in labels:
+            iv = m["intervals"].get(lab) or {}
+            values += [iv.get("coverage"), iv.get("width")]
+        rows.append((m["name"], values))
+    return Table(f"Summary {feature_set}: CRPS estimate (m/s², {metrics.get('crps_grid')}-level"
+                 " grid), crossing rate, coverage", f"summary-{feature_set}", cols, rows,
+                 fmt="{:.4f}", best=None)
+
+
+def _all_tables(metrics: dict) -> list[Table]:
+    out = []
+    for fs in feature_sets(metrics):
+        out += loss_tables(metrics, fs)
+        summary = summary_table(metrics, fs)
+        out += [summary] if summary is not None else []
+    return out
+
+
+def to_csv(tables: Sequence[Table]) -> str:
+    """Loss tables in one long csv: ``table,method,<column>...`` at full precision."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    for t in tables:
+        writer.writerow(["table", "method", *t.columns])
+        for name, values in t.rows + t.extra:
+            writer.writerow([t.name, name, *("" if v is None else repr(v) for v in values)])
+    return buf.getvalue()
+
+
+def to_markdown(table: Table) -> str:
+    """A GitHub-flavoured markdown table, best values in ``**bold**``.
+
+    Example:
+        >>> print(to_markdown(Table("T", "t", ["0.5"], [("QR", [0.25]), ("DGP", [0.5])])))
+        **T**
+        <BLANKLINE>
+        | Methods | 0.5 |
+        | --- | --- |
+        | QR | **0.250000** |
+        | DGP | 0.500000 |
+    """
+    lines = [f"**{table.title}**", "", "| Methods | " + " | ".join(table.columns) + " |",
+             "| --- |" + " --- |" * len(table.columns)]
+    for (name, values), marks in zip(table.rows, table.bold(), strict=True):
+        cells = [f"**{table.cell(v)}**" if b else table.cell(v)
+                 for v, b in zip(values, marks, strict=True)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    for name, values in table.extra:
+        lines.append(f"| *{name}* | " + " | ".join(f"*{table.cell(v)}*" for v in values) + " |")
+    return "\n".join(lines)
+
+
+def _tex(text: str) -> str:
+    for char, escaped in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"),
+                          ("_", r"\_"), ("#", r"\#"), ("$", r"\$"), ("–", "--")):
+        text = text.replace(char, escaped)
+    return text.replace("m/s²", r"m/s\textsuperscript{2}")
+
+
+def to_latex(table: Table) -> str:
+    r"""A ``table*`` in the paper's style: ruled cells, bold header and best values.
+
+    Example:
+        >>> tex = to_latex(Table("T", "t", ["0.5"], [("QR", [0.25]), ("DGP", [0.5])]))
+        >>> r"QR & \textbf{0.250000} \\" in tex, r"DGP & 0.500000 \\" in tex
+        (True, True)
+    """
+    head = " & ".join([r"\textbf{Methods}", *(rf"\textbf{{{c}}}" for c in table.columns)])
+    lines = [
+        r"\begin{table*}[!htb]", r"\small\sffamily\centering",
+        rf"\caption{{{_tex(table.title)}}}", rf"\label{{tab:{table.name}}}",
+        rf"\begin{{tabular}}{{|*{{{len(table.columns) + 1}}}{{l|}}}}", r"\hline",
+        head + r" \\", r"\hline",
+    ]
+    for (name, values), marks in zip(table.rows, table.bold(), strict=True):
+        cells = [rf"\textbf{{{_tex(table.cell(v))}}}" if b else _tex(table.cell(v))
+                 for v, b in zip(values, marks, strict=True)]
+        lines += [" & ".join([_tex(name), *cells]) + r" \\", r"\hline"]
+    for name, values in table.extra:
+        cells = [rf"\textit{{{_tex(table.cell(v))}}}" for v in values]
+        lines += [" & ".join([rf"\textit{{{_tex(name)}}}", *cells]) + r" \\", r"\hline"]
+    lines += [r"\end{tabular}", r"\end{table*}"]
+    return "\n".join(lines)
+
+
+def to_rich(table: Table) -> RichTable:
+    """The table for the terminal, best values bold green."""
+    out = RichTable(title=table.title, title_justify="left")
+    out.add_column("method")
+    for c in table.columns:
+        out.add_column(c, justify="right")
+    for (name, values), marks in zip(table.rows, table.bold(), strict=True):
+        out.add_row(name, *(f"[bold green]{table.cell(v)}[/]" if b else table.cell(v)
+                            for v, b in zip(values, marks, strict=True)))
+    for name, values in table.extra:
+        out.add_row(f"[italic]{name}[/]", *(f"[italic]{table.cell(v)}[/]" for v in values))
+    return out
+
+
+def write_tables(metrics: dict, out: Path) -> list[Path]:
+    """``table.csv`` (loss tables), ``table.md`` and ``table.tex`` (all tables) in ``out``."""
+    tables = _all_tables(metrics)
+    losses = [t for t in tables if t.best is not None]
+    return [
+        atomic_write_text(out / "table.csv", to_csv(losses)),
+        atomic_write_text(out / "table.md", "\n\n".join(map(to_markdown, tables)) + "\n"),
+        atomic_write_text(out / "table.tex", "\n\n".join(map(to_latex, tables)) + "\n"),
+    ]
+
+
+def print_tables(metrics: dict, console: Console) -> None:
+    """The averaged loss, ratio and summary tables of each feature set."""
+    for t in _all_tables(metrics):
+        if not t.detail:
+            console.print(to_rich(t))

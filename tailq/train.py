@@ -1,0 +1,281 @@
+"""``tailq train``: fit a quantile model on a prepared dataset, in a new run directory."""
+
+from __future__ import annotations
+
+import copy
+import io
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from tailq.data.dataset import Prepared, load_prepared
+from tailq.errors import TailqError
+from tailq.models import Normalizer, QuantileModel, build_model, load_model, save_model
+from tailq.models.base import pinball_loss
+from tailq.runs import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    new_run_dir,
+    provenance,
+)
+
+__all__ = ["display_name", "validation_pinball", "fit", "run"]
+
+VAL_SEED = 12345  # fixed RNG for stochastic validation losses (AQF's Monte Carlo alphas)
+
+
+def display_name(kind: str, hparams: dict) -> str:
+    """The method's name as the paper's tables spell it, e.g. ``AQF-nlsq``.
+
+    Example:
+        >>> display_name("anf", {"transformer": "affine"}), display_name("qr", {})
+        ('ANF-affine', 'QR')
+    """
+    name = kind.upper()
+    if kind in ("anf", "aqf"):
+        name += f"-{hparams.get('transformer', 'nlsq')}"
+    if hparams.get("noncrossing"):
+        name += "-noncrossing"
+    return name
+
+
+def _tensors(prepared: Prepared, split: str) -> tuple[torch.Tensor, torch.Tensor]:
+    s, a = prepared.arrays(split)
+    return torch.tensor(s, dtype=torch.float32), torch.tensor(a, dtype=torch.float32)
+
+
+def _independent_qr(model: QuantileModel) -> bool:
+    return model.kind == "qr" and not model.hparams.get("noncrossing", False)
+
+
+@torch.no_grad()
+def _val_loss(model: QuantileModel, s: torch.Tensor, a: torch.Tensor, batch: int) -> torch.Tensor:
+    """Validation loss, per level for independent QR (L,), else a scalar (1,)."""
+    rng = torch.get_rng_state()
+    torch.manual_seed(VAL_SEED)
+    total = None
+    for i in range(0, len(s), batch):
+        part = (model.per_level_loss(s[i:i + batch], a[i:i + batch]) if _independent_qr(model)
+                else model.loss(s[i:i + batch], a[i:i + batch]).reshape(1))
+        total = part * len(s[i:i + batch]) + (0 if total is None else total)
+    torch.set_rng_state(rng)
+    return total / len(s)
+
+
+@torch.no_grad()
+def validation_pinball(model: QuantileModel, s: torch.Tensor, a: torch.Tensor,
+                       levels: list[float], batch: int = 65_536) -> torch.Tensor:
+    """Mean pinball loss (m/s^2) per level and action dim, shape (L, D).
+
+    Dimension j > 0 is scored conditionally on the true actions before it, as in the paper.
+    """
+    alphas = torch.tensor(levels, dtype=s.dtype)
+    total = torch.zeros(len(levels), a.shape[1], dtype=torch.float64)
+    for i in range(0, len(s), batch):
+        q = model.quantiles(s[i:i + batch], alphas, a_cond=a[i:i + batch])  # (N, L, D)
+        loss = pinball_loss(a[i:i + batch, None, :], q, alphas[None, :, None])
+        total += loss.double().sum(0)
+    return total / len(s)
+
+
+def _checkpoint(path: Path, state: dict) -> None:
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _best_model(model: QuantileModel, best: dict) -> QuantileModel:
+    """The model assembled from the best validation state (per level for independent QR)."""
+    out = copy.deepcopy(model)
+    if _independent_qr(model):
+        for level, state in enumerate(best["level_states"]):
+            out.load_level_state(level, state)
+    else:
+        out.load_state_dict(best["state"])
+    return out.eval()
+
+
+def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_dir: Path,
+        resume_state: dict | None = None, progress: bool = True) -> tuple[QuantileModel, dict]:
+    """Train with early stopping on validation; checkpoints every epoch; returns the best model.
+
+    Independent QR keeps the best state of every level separately and stops when every level
+    has gone ``patience`` epochs without improving.
+    """
+    s_train, a_train = train
+    s_val, a_val = val
+    optimizer = torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
+                                 weight_decay=float(tcfg.weight_decay))
+    order = torch.Generator().manual_seed(int(tcfg.seed) + 1)
+    n_slots = len(model.hparams["levels"]) if _independent_qr(model) else 1
+    if resume_state is None:
+        state: dict[str, Any] = {"epoch": 0, "history": [], "best_val": [math.inf] * n_slots,
+                                 "bad_epochs": [0] * n_slots, "best": {}}
+    else:
+        state = resume_state
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optim"])
+        order.set_state(state["order_rng"])
+        torch.set_rng_state(state["torch_rng"])
+    batch, epochs, patience = int(tcfg.batch_size), int(tcfg.epochs), int(tcfg.patience)
+    clip = float(tcfg.get("grad_clip", 10.0))
+
+    columns = (TextColumn("train epoch {task.completed}/{task.total}"), BarColumn(),
+               TextColumn("{task.fields[info]}"), TimeRemainingColumn())
+    with Progress(*columns, console=Console(stderr=True), transient=True,
+                  disable=not progress) as bar:
+        task = bar.add_task("train", total=epochs, completed=state["epoch"], info="")
+        while state["epoch"] < epochs and min(state["bad_epochs"]) < patience:
+            epoch = state["epoch"] + 1
+            start = time.perf_counter()
+            model.train()
+            perm = torch.randperm(len(s_train), generator=order)
+            total, seen = 0.0, 0
+            for b, i in enumerate(range(0, len(perm), batch)):
+                idx = perm[i:i + batch]
+                loss = model.loss(s_train[idx], a_train[idx])
+                if not torch.isfinite(loss):
+                    raise TailqError(
+                        f"non-finite training loss at epoch {epoch}, batch {b}; training stopped."
+                        f" The last good checkpoint is {run_dir / 'last.pt'} (epoch"
+                        f" {state['epoch']}); try a lower trainer.lr")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if not _independent_qr(model):  # a global norm would couple QR's levels
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+                optimizer.step()
+                total += float(loss.detach()) * len(idx)
+                seen += len(idx)
+            model.eval()
+            val = _val_loss(model, s_val, a_val, int(tcfg.eval_batch))
+            if not torch.isfinite(val).all():
+                raise TailqError(f"non-finite validation loss at epoch {epoch}; training stopped."
+                                 f" The last good checkpoint is {run_dir / 'last.pt'}")
+            improved = False
+            for k in range(n_slots):
+                if state["bad_epochs"][k] >= patience:
+                    continue  # this level has stopped: its best state is frozen
+                if float(val[k]) < state["best_val"][k]:
+                    state["best_val"][k], state["bad_epochs"][k] = float(val[k]), 0
+                    improved = True
+                    if _independent_qr(model):
+                        state["best"].setdefault("level_states", [None] * n_slots)[k] = {
+                            n: v.clone() for n, v in model.level_state(k).items()}
+                    else:
+                        state["best"]["state"] = copy.deepcopy(model.state_dict())
+                else:
+                    state["bad_epochs"][k] += 1
+            state["history"].append({"epoch": epoch, "train_loss": total / seen,
+                                     "val_loss": float(val.sum()),
+                                     "seconds": time.perf_counter() - start})
+            state["epoch"] = epoch
+            if improved:
+                save_model(_best_model(model, state["best"]), run_dir / "model.pt")
+            _checkpoint(run_dir / "last.pt", {
+                **state, "model": model.state_dict(), "optim": optimizer.state_dict(),
+                "order_rng": order.get_state(), "torch_rng": torch.get_rng_state()})
+            _write_history(run_dir, state["history"])
+            bar.update(task, completed=epoch, info=f"loss {total / seen:.4f}  val"
+                                                   f" {float(val.sum()):.4f}")
+    return _best_model(model, state["best"]), state
+
+
+def _write_history(run_dir: Path, history: list[dict]) -> None:
+    lines = ["epoch,train_loss,val_loss,seconds"] + [
+        f"{h['epoch']},{h['train_loss']:.8g},{h['val_loss']:.8g},{h['seconds']:.4f}"
+        for h in history]
+    atomic_write_text(run_dir / "metrics.csv", "\n".join(lines) + "\n")
+
+
+def _run_root(cfg: DictConfig) -> tuple[Path, str]:
+    """Sweeps keep all their runs in the sweep directory; single runs go to paths.root/train."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+        return Path(HydraConfig.get().sweep.dir), ""
+    return Path(cfg.paths.root), "train"
+
+
+def _resume_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
+    """The resumed run's saved config, with this command's ``trainer.*`` overrides on top."""
+    run_dir = Path(str(cfg.resume))
+    if not (run_dir / "last.pt").is_file() or not (run_dir / "config.yaml").is_file():
+        raise TailqError(f"{run_dir}: not a resumable training run (no last.pt/config.yaml)")
+    saved = OmegaConf.load(run_dir / "config.yaml")
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        for override in HydraConfig.get().overrides.task:
+            key, _, value = override.partition("=")
+            if key.startswith("trainer."):
+                OmegaConf.update(saved, key, OmegaConf.create({"v": value}).v if value else None)
+    return saved, run_dir
+
+
+def run(cfg: DictConfig) -> Path:
+    resume_state = None
+    if cfg.get("resume"):
+        cfg, run_dir = _resume_config(cfg)
+        resume_state = torch.load(run_dir / "last.pt", weights_only=True)
+    torch.set_num_threads(int(cfg.trainer.threads))
+    if cfg.dataset:
+        prepared = load_prepared(cfg.dataset)
+    else:
+        from tailq.prepare import prepare_dataset
+
+        prepared = prepare_dataset(cfg, progress=bool(cfg.progress))
+    kind = str(cfg.model.kind)
+    hparams = OmegaConf.to_container(cfg.model.get("hparams") or {}, resolve=True)
+    levels = [float(x) for x in cfg.quantiles.levels]
+    if kind == "qr":
+        hparams["levels"] = levels
+    if kind not in ("anf", "aqf"):
+        hparams.pop("transformer", None)
+    norm = Normalizer.from_manifest(prepared.manifest["norm"], prepared.feature_names,
+                                    prepared.action_names)
+    torch.manual_seed(int(cfg.trainer.seed))
+    model = build_model(kind, len(prepared.feature_names), len(prepared.action_names), norm,
+                        **hparams)
+    name = display_name(kind, hparams)
+    if resume_state is None:
+        root, sub = _run_root(cfg)
+        run_dir = new_run_dir(root, sub, f"{name}-{prepared.feature_set}")
+        cfg = copy.deepcopy(cfg)
+        OmegaConf.update(cfg, "dataset", str(prepared.path.resolve()))
+        atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+
+    train, val = _tensors(prepared, "train"), _tensors(prepared, "val")
+    start = time.perf_counter()
+    best, state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
+                      progress=bool(cfg.progress))
+    seconds = time.perf_counter() - start + sum(
+        h["seconds"] for h in (resume_state or {}).get("history", []))
+    best = load_model(run_dir / "model.pt")
+    pinball = validation_pinball(best, *val, levels)  # (L, D)
+    summary = {
+        "name": name, "model": kind, "coupling": hparams.get("transformer"),
+        "hparams": hparams, "feature_set": prepared.feature_set, "levels": levels,
+        "dataset": str(prepared.path.resolve()), "fingerprint": prepared.fingerprint,
+        "best_epoch": int(min(range(len(state["history"])), key=lambda i: state["history"][i][
+            "val_loss"]) + 1),
+        "epochs_run": state["epoch"], "train_seconds": seconds,
+        "val_pinball": {f"{lv:g}": float(pinball[i].mean()) for i, lv in enumerate(levels)},
+        "val_pinball_per_dim": {d: {f"{lv:g}": float(pinball[i, j]) for i, lv in enumerate(levels)}
+                                for j, d in enumerate(prepared.action_names)},
+        "provenance": provenance(),
+    }
+    if kind == "qr":
+        summary["val_crossing_rate"] = float(best.crossing_rate(val[0], a_cond=val[1]))
+    atomic_write_json(run_dir / "summary.json", summary)
+    Console().print(f"{name} on {prepared.feature_set}: best epoch {summary['best_epoch']} of"
+                    f" {state['epoch']}, val pinball " + " ".join(
+                        f"{k}:{v:.4f}" for k, v in summary["val_pinball"].items()))
+    return run_dir

@@ -1,0 +1,257 @@
+"""Tests of ``tailq evaluate`` / ``tailq report``: scoring, oracle ratio, tables, CLI end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from scipy.stats import norm as gaussian
+
+from tailq import tables
+from tailq.data.features import ACTION_SETS, FEATURE_SETS
+from tailq.errors import TailqError
+from tailq.evaluate import evaluate_methods, find_runs, load_methods
+from tailq.scoring import Method, Settings, score_dataset
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _truth(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Location and scale (m/s²) of the Gaussian known-truth law a | s, each (N, D)."""
+    mu = 0.5 - 0.1 * s[:, [1]]  # thw drives the mean
+    sigma = 0.2 + 0.05 * s[:, [3]] / 30.0
+    return mu, sigma
+
+
+def make_prepared(root: Path, feature_set: str = "1d", vehicles: int = 40, rows: int = 25,
+                  seed: int = 0, override_every: int = 0) -> Path:
+    """A prepared dataset whose actions follow :func:`_truth` (both dims for 2d)."""
+    rng = np.random.default_rng(seed)
+    feats, acts = list(FEATURE_SETS[feature_set]), list(ACTION_SETS[feature_set])
+    n = vehicles * rows
+    s = np.column_stack([rng.uniform(5, 60, n), rng.uniform(0.3, 3, n), rng.normal(0, 0.1, n),
+                         rng.uniform(10, 35, n), rng.uniform(10, 35, n)]
+                        + [rng.integers(0, 3, n).astype(float) for _ in feats[5:]])
+    mu, sigma = _truth(s)
+    a = mu + sigma * rng.standard_normal((n, len(acts)))
+    frame = pd.DataFrame(s, columns=feats).assign(**{k: a[:, j] for j, k in enumerate(acts)})
+    frame.insert(0, "recording_id", np.repeat(np.arange(vehicles) % 3 + 1, rows).astype("int32"))
+    frame.insert(1, "vehicle_id", np.repeat(np.arange(vehicles), rows).astype("int32"))
+    frame["override"] = (np.arange(n) % override_every == 0) if override_every else False
+    path = root / f"prepared-{feature_set}-{seed}"
+    path.mkdir(parents=True)
+    for split in ("train", "val", "test"):
+        pq.write_table(pa.Table.from_pandas(frame, preserve_index=False),
+                       path / f"{split}.parquet")
+    manifest = {
+        "schema_version": 1, "fingerprint": f"fp{feature_set}{seed}", "feature_set": feature_set,
+        "features": [{"name": f, "unit": "-"} for f in feats],
+        "actions": [{"name": a_, "unit": "m/s^2"} for a_ in acts],
+        "norm": {"features": {f: {"mean": float(frame[f].mean()), "std": float(frame[f].std())}
+                              for f in feats},
+                 "actions": {a_: {"mean": 0.0, "std": 0.3} for a_ in acts}},
+        "rows": {"train": n, "val": n, "test": n}, "oracle": None,
+    }
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    return path
+
+
+class GaussianOracle:
+    """The exact quantiles of :func:`_truth`, in the oracle interface (numpy)."""
+
+    def quantiles(self, features, alphas, a_cond=None, feature_set="1d"):
+        mu, sigma = _truth(features)
+        d = len(ACTION_SETS[feature_set])
+        z = gaussian.ppf(np.asarray(alphas))[None, :, None]  # (1, L, 1)
+        return np.repeat(mu[:, None] + sigma[:, None] * z, d, axis=2)[..., :d]
+
+
+class GaussianModel(torch.nn.Module):
+    """A stand-in model: :func:`_truth` with its scale multiplied by ``inflate``."""
+
+    kind = "gauss"
+
+    def __init__(self, inflate: float = 1.0, shift: float = 0.0, d: int = 1) -> None:
+        super().__init__()
+        self.inflate, self.shift, self.n_actions = inflate, shift, d
+
+    def quantiles(self, s, alphas, a_cond=None):
+        mu, sigma = (torch.as_tensor(x) for x in _truth(s.double().numpy()))
+        z = torch.special.ndtri(torch.as_tensor(alphas, dtype=torch.float64))[None, :, None]
+        q = mu[:, None] + self.shift + self.inflate * sigma[:, None] * z  # (N, L, 1)
+        return q.expand(-1, -1, self.n_actions)
+
+
+class FixedLevels(GaussianModel):
+    """A stand-in QR: only its trained levels."""
+
+    kind = "qr"
+
+    def __init__(self, levels):
+        super().__init__()
+        self.levels = torch.tensor(levels)
+
+    def quantiles(self, s, alphas, a_cond=None):
+        if not all(any(abs(a - x) < 1e-9 for x in self.levels.tolist()) for a in alphas.tolist()):
+            raise ValueError("untrained level")
+        return super().quantiles(s, alphas, a_cond)
+
+
+def _prepared(path):
+    from tailq.data.dataset import load_prepared
+
+    return load_prepared(path)
+
+
+def test_oracle_as_model_has_ratio_one_and_misspecified_above(tmp_path):
+    prepared = _prepared(make_prepared(tmp_path, vehicles=400, rows=50, override_every=7))
+    methods = [Method("exact", GaussianModel()), Method("wide", GaussianModel(1.4)),
+               Method("shifted", GaussianModel(shift=0.1))]
+    settings = Settings(bootstrap_n=50, crps_grid=19, batch_rows=3000)
+    entries, oracle, diffs = score_dataset(prepared, methods, settings, GaussianOracle())
+    exact, wide, shifted = entries
+    for key, ratio in exact["oracle_ratio"].items():
+        assert ratio["value"] == pytest.approx(1.0, abs=1e-6), key  # float32 levels
+    for key, ratio in wide["oracle_ratio"].items():  # a wider law has the same median
+        assert ratio["value"] > (1.0 - 1e-6 if key == "0.5" else 1.01), key
+    assert all(r["value"] > 1.01 for r in shifted["oracle_ratio"].values())
+    assert oracle["rows_excluded"] == len(range(0, 20_000, 7))
+    assert oracle["rows"] + oracle["rows_excluded"] == exact["rows"] == 20_000
+    # The exact model is calibrated: coverage within sampling error of nominal.
+    for key, cov in exact["coverage"].items():
+        assert abs(cov["error"]) < 4 * np.sqrt(float(key) * (1 - float(key)) / 20_000) + 1e-3
+    assert exact["intervals"]["90%"]["coverage"] == pytest.approx(0.9, abs=0.01)
+    assert exact["crossing_rate"] == 0.0
+    assert exact["crps"]["value"] < min(wide["crps"]["value"], shifted["crps"]["value"])
+    assert {(d["a"], d["b"]) for d in diffs} == {("exact", "wide"), ("exact", "shifted"),
+                                                  ("wide", "shifted")}
+    d = next(d for d in diffs if d["b"] == "wide")
+    # exact is better at every level but the median, where both are exact
+    assert all(v["ci"][1] < 0 for k, v in d["pinball"].items() if k != "0.5")
+
+
+def test_streaming_is_batch_size_invariant(tmp_path):
+    prepared = _prepared(make_prepared(tmp_path, feature_set="2d", vehicles=30, rows=11))
+    methods = [Method("m", GaussianModel(1.2, d=2))]
+    one = score_dataset(prepared, methods, Settings(batch_rows=7, bootstrap_n=20), None)[0][0]
+    big = score_dataset(prepared, methods, Settings(batch_rows=10_000, bootstrap_n=20), None)[0][0]
+    assert one["vehicles"] == big["vehicles"] == 30
+    for key in one["pinball"]:
+        assert one["pinball"][key]["value"] == pytest.approx(big["pinball"][key]["value"])
+        assert one["pinball"][key]["ci"] == pytest.approx(big["pinball"][key]["ci"])
+    # 2d: the average over dims is the mean of the per-dim values
+    for key, item in one["pinball"].items():
+        per_dim = [one["pinball_per_dim"][a][key]["value"] for a in ("a_lon", "a_lat")]
+        assert item["value"] == pytest.approx(np.mean(per_dim))
+
+
+def test_fixed_level_model_is_scored_at_its_levels_only(tmp_path):
+    prepared = _prepared(make_prepared(tmp_path))
+    methods = [Method("QR", FixedLevels([0.05, 0.5, 0.95])), Method("any", GaussianModel())]
+    entries, _, diffs = score_dataset(prepared, methods, Settings(bootstrap_n=10), None)
+    qr = entries[0]
+    assert qr["levels"] == [0.05, 0.5, 0.95] and set(qr["pinball"]) == {"0.05", "0.5", "0.95"}
+    assert qr["crps"] is None and "only its trained levels" in qr["note"]
+    assert list(qr["intervals"]) == ["90%"]
+    assert set(diffs[0]["pinball"]) == {"0.05", "0.5", "0.95"} and diffs[0]["crps"] is None
+
+
+def test_pinball_table_bold_is_column_minimum():
+    metrics = {"intervals": {}, "crps_grid": 9, "oracle": [], "methods": [
+        {"name": n, "feature_set": "1d", "actions": ["a_lon"], "pinball": {
+            "0.01": {"value": v1}, "0.5": {"value": v2}}} for n, v1, v2 in
+        [("AQF-nlsq", 0.3, 0.1), ("QR", 0.2, 0.4), ("DGP", 0.25, 0.1)]]}
+    (table,) = tables.loss_tables(metrics, "1d")
+    assert [name for name, _ in table.rows] == ["QR", "DGP", "AQF-nlsq"]  # paper order
+    md = tables.to_markdown(table).splitlines()
+    assert md[4] == "| QR | **0.200000** | 0.400000 |"
+    assert md[5] == "| DGP | 0.250000 | **0.100000** |"  # ties are all bold
+    assert md[6] == "| AQF-nlsq | 0.300000 | **0.100000** |"
+    tex = tables.to_latex(table)
+    assert r"QR & \textbf{0.200000} & 0.400000 \\" in tex
+    assert r"AQF-nlsq & 0.300000 & \textbf{0.100000} \\" in tex
+    assert r"\textbf{Methods} & \textbf{0.01} & \textbf{0.5} \\" in tex
+
+
+def test_find_runs_rejects_non_runs(tmp_path):
+    with pytest.raises(TailqError, match="neither a training run"):
+        find_runs(tmp_path)
+    with pytest.raises(TailqError, match="no such run"):
+        find_runs(tmp_path / "absent")
+
+
+def _fake_run(root: Path, name: str, kind: str, dataset: Path, **hparams) -> Path:
+    from tailq.models import Normalizer, build_model, save_model
+
+    run = root / "sweep" / name
+    run.mkdir(parents=True)
+    torch.manual_seed(0)
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    feats = [f["name"] for f in manifest["features"]]
+    acts = [a["name"] for a in manifest["actions"]]
+    norm = Normalizer.from_manifest(manifest["norm"], feats, acts)
+    save_model(build_model(kind, len(feats), len(acts), norm, **hparams), run / "model.pt")
+    (run / "summary.json").write_text(json.dumps({
+        "model": kind, "coupling": None, "feature_set": manifest["feature_set"],
+        "dataset": str(dataset), "name": name, "levels": hparams.get("levels")}))
+    return run
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = os.environ | {"PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "tailq.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_evaluate_and_report_end_to_end(tmp_path):
+    pytest.importorskip("tailq.models")
+    data = make_prepared(tmp_path, vehicles=20, rows=10)
+    _fake_run(tmp_path, "DGP", "dgp", data, hidden=8, depth=1)
+    _fake_run(tmp_path, "QR", "qr", data, hidden=8, depth=1, levels=[0.01, 0.5, 0.99])
+    out = tmp_path / "out"
+    proc = _cli("evaluate", f"run={tmp_path / 'sweep'}", f"paths.root={out}", "bootstrap.n=20",
+                "progress=false", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    last = proc.stdout.strip().splitlines()[-1]
+    assert last.startswith("output: ")
+    eval_dir = Path(last.removeprefix("output: "))
+    assert eval_dir.parent == out / "evaluate"
+    names = {p.name for p in eval_dir.iterdir()}
+    assert {"metrics.json", "table.csv", "table.md", "table.tex", "pinball-1d.png",
+            "calibration-1d.png"} <= names
+    assert not any(n.startswith(".") for n in names)  # no temporary files left
+    metrics = json.loads((eval_dir / "metrics.json").read_text())
+    assert [m["name"] for m in metrics["methods"]] == ["DGP", "QR"]
+    assert "0.001" in metrics["methods"][0]["pinball"]
+    assert set(metrics["methods"][1]["pinball"]) == {"0.01", "0.5", "0.99"}
+    assert "| QR |" in (eval_dir / "table.md").read_text()
+
+    proc = _cli("report", f"runs=[{eval_dir}]", f"paths.root={out}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    report_dir = Path(proc.stdout.strip().splitlines()[-1].removeprefix("output: "))
+    assert (report_dir / "table.md").read_text().index("| QR |") < (
+        report_dir / "table.md").read_text().index("| DGP |")
+    assert (report_dir / "pinball-1d.png").stat().st_size > 0
+
+
+
+def test_other_dataset_must_have_the_same_features(tmp_path):
+    pytest.importorskip("tailq.models")
+    data = make_prepared(tmp_path, vehicles=3, rows=3)
+    run = _fake_run(tmp_path, "DGP", "dgp", data, hidden=8, depth=1)
+    other = make_prepared(tmp_path, feature_set="2d", vehicles=3, rows=3)
+    methods = load_methods([run])
+    with pytest.raises(TailqError, match="trained on features"):
+        evaluate_methods(methods, Settings(bootstrap_n=0), dataset=other)
+    metrics = evaluate_methods(methods, Settings(bootstrap_n=0, crps_grid=0), dataset=data)
+    assert metrics["methods"][0]["crps"] is None
+    assert metrics["methods"][0]["pinball"]["0.5"]["ci"] == [None, None]

@@ -1,0 +1,319 @@
+"""Contract, transform and fit tests of the quantile models."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from tailq.errors import TailqError
+from tailq.models import (
+    AQF,
+    MODELS,
+    QR,
+    Normalizer,
+    QuantileModel,
+    build_model,
+    load_model,
+    save_model,
+)
+from tailq.models.aqf import ALPHA_SAMPLING, sample_alphas
+from tailq.models.flow import AutoregressiveFlow
+from tailq.models.transforms import NLSQ, TRANSFORMERS, Affine
+
+torch.set_num_threads(2)
+
+ALPHAS = [0.001, 0.05, 0.25, 0.5, 0.75, 0.95, 0.999]
+SMALL = {"hidden": 16, "depth": 2}
+SMALL_FLOW = {**SMALL, "n_transforms": 2, "context": 8, "made_hidden": 16}
+
+# (kind, D, hyperparameters): every model x transformer x feature set.
+CASES = {
+    "qr-1d": ("qr", 1, {**SMALL, "levels": ALPHAS}),
+    "qr-noncrossing-1d": ("qr", 1, {**SMALL, "levels": ALPHAS, "noncrossing": True}),
+    "qr-2d": ("qr", 2, {**SMALL, "levels": ALPHAS}),
+    "qr-noncrossing-2d": ("qr", 2, {**SMALL, "levels": ALPHAS, "noncrossing": True}),
+    "dgp-1d": ("dgp", 1, SMALL),
+    "dgp-2d": ("dgp", 2, SMALL),
+    **{
+        f"{kind}-{tr}-{d}d": (kind, d, {**SMALL_FLOW, "transformer": tr})
+        for kind in ("anf", "aqf") for tr in TRANSFORMERS for d in (1, 2)
+    },
+    "aqf-nlsq-tail-1d": ("aqf", 1, {**SMALL_FLOW, "alpha_sampling": "tail"}),
+    "aqf-affine-stratified-2d": (
+        "aqf", 2, {**SMALL_FLOW, "transformer": "affine", "alpha_sampling": "stratified"}),
+}
+
+
+def n_features(d: int) -> int:
+    return 5 if d == 1 else 7
+
+
+def draw(n: int, d: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """a_lon ~ s0 + (0.5 + 0.5 |s1|) N(0, 1); a_lat | a_lon ~ 0.5 a_lon + 0.3 s2 + 0.3 N(0, 1)."""
+    s = torch.randn(n, n_features(d), generator=generator)
+    lon = s[:, 0] + (0.5 + 0.5 * s[:, 1].abs()) * torch.randn(n, generator=generator)
+    if d == 1:
+        return s, lon[:, None]
+    lat = 0.5 * lon + 0.3 * s[:, 2] + 0.3 * torch.randn(n, generator=generator)
+    return s, torch.stack([lon, lat], dim=-1)
+
+
+def true_quantiles(s: torch.Tensor, a: torch.Tensor, alphas: torch.Tensor) -> torch.Tensor:
+    """The exact conditional quantiles (N, L, D) of :func:`draw`, lateral given a[:, 0]."""
+    z = torch.special.ndtri(alphas)
+    lon = s[:, :1] + (0.5 + 0.5 * s[:, 1:2].abs()) * z
+    if a.shape[1] == 1:
+        return lon[..., None]
+    lat = 0.5 * a[:, :1] + 0.3 * s[:, 2:3] + 0.3 * z
+    return torch.stack([lon, lat], dim=-1)
+
+
+def make(case: str, seed: int = 0) -> tuple[QuantileModel, torch.Tensor, torch.Tensor]:
+    kind, d, hparams = CASES[case]
+    torch.manual_seed(seed)
+    s, a = draw(2000, d, torch.Generator().manual_seed(seed))
+    norm = Normalizer.from_data(s, a)
+    return build_model(kind, n_features(d), d, norm, **hparams), s, a
+
+
+# Contract ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_contract(case: str, tmp_path):
+    model, s, a = make(case)
+    kind, d, _ = CASES[case]
+    s, a = s[:64], a[:64]
+    assert model.kind == kind and MODELS[kind] is type(model)
+
+    loss = model.loss(s, a)
+    assert loss.shape == () and torch.isfinite(loss)
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, f"no gradient reaches {name}"
+
+    q = model.quantiles(s, ALPHAS, a_cond=a)
+    assert q.shape == (64, len(ALPHAS), d) and torch.isfinite(q).all()
+    x = model.sample(s, 3, generator=torch.Generator().manual_seed(0))
+    assert x.shape == (64, 3, d) and torch.isfinite(x).all()
+
+    if isinstance(model, QR):
+        rate = model.crossing_rate(s, a_cond=a)
+        assert isinstance(rate, float) and 0.0 <= rate <= 1.0
+    if not isinstance(model, QR) or model.noncrossing:
+        assert (q.diff(dim=1) >= 0).all(), "quantiles must not decrease in alpha"
+        if isinstance(model, QR):
+            assert model.crossing_rate(s, a_cond=a) == 0.0
+
+    json.dumps(model.config())
+    path = save_model(model, tmp_path / "model.pt")
+    assert [p.name for p in tmp_path.iterdir()] == ["model.pt"]  # no temporary file left
+    ckpt = torch.load(path, weights_only=True)
+    assert set(ckpt) == {"kind", "config", "state_dict", "norm"}
+    loaded = load_model(path)
+    assert type(loaded) is type(model) and loaded.config() == model.config()
+    assert torch.equal(loaded.quantiles(s, ALPHAS, a_cond=a), q)
+    again = loaded.sample(s, 3, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(again, x)
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if CASES[c][1] == 2 and "dgp" not in c])
+def test_lateral_is_conditional_on_longitudinal(case: str):
+    model, s, a = make(case)
+    s, a = s[:32], a[:32]
+    with pytest.raises(ValueError, match="a_cond"):
+        model.quantiles(s, [0.5])
+    shifted = a.clone()
+    shifted[:, 0] += 1.0
+    q, q_shifted = model.quantiles(s, [0.5], a), model.quantiles(s, [0.5], shifted)
+    assert torch.equal(q[..., 0], q_shifted[..., 0])  # lon is marginal
+    assert not torch.allclose(q[..., 1], q_shifted[..., 1])  # lat reads a_lon
+    # A (N, D - 1) prefix is enough.
+    assert torch.equal(model.quantiles(s, [0.5], a[:, :1]), q)
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if CASES[c][0] in ("anf", "aqf")])
+def test_flow_depends_on_state(case: str):
+    model, s, _ = make(case)
+    s = s[:2].clone()
+    s[1] = s[0] + 1.0
+    q = model.quantiles(s, [0.05, 0.5, 0.95], a_cond=torch.zeros(2, CASES[case][1]))
+    assert not torch.allclose(q[0], q[1])
+
+
+def test_dgp_ignores_a_cond():
+    model, s, a = make("dgp-2d")
+    assert torch.equal(model.quantiles(s[:8], [0.3]), model.quantiles(s[:8], [0.3], a[:8]))
+
+
+# QR --------------------------------------------------------------------------------------------
+
+
+def test_qr_levels_are_independent():
+    model, s, a = make("qr-1d")
+    model.per_level_loss(s[:64], a[:64])[2].backward()
+    for p in model.parameters():
+        others = torch.cat([p.grad[:2].flatten(), p.grad[3:].flatten()])
+        assert p.grad[2].abs().sum() > 0 and (others == 0).all()
+
+
+def test_qr_level_state_round_trip():
+    model, s, _ = make("qr-2d")
+    kind, d, hparams = CASES["qr-2d"]
+    donor = build_model(kind, n_features(d), d, model.norm, **hparams)  # fresh random weights
+    before = model.quantiles(s[:16], ALPHAS, s[:16, :2])
+    model.load_level_state(3, donor.level_state(3))
+    after = model.quantiles(s[:16], ALPHAS, s[:16, :2])
+    expected = donor.quantiles(s[:16], ALPHAS, s[:16, :2])
+    assert torch.equal(after[:, 3], expected[:, 3])
+    keep = [i for i in range(len(ALPHAS)) if i != 3]
+    assert torch.equal(after[:, keep], before[:, keep])
+
+
+def test_qr_rejects_untrained_levels_and_shared_state():
+    model, s, _ = make("qr-1d")
+    with pytest.raises(ValueError, match="levels it was trained for"):
+        model.quantiles(s[:4], [0.5, 0.9])
+    assert model.quantiles(s[:4], [0.999, 0.05]).shape == (4, 2, 1)
+    noncrossing, _, _ = make("qr-noncrossing-1d")
+    with pytest.raises(ValueError, match="noncrossing"):
+        noncrossing.level_state(0)
+
+
+# Transforms and flows --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(TRANSFORMERS))
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_transform_round_trip_and_log_det(name: str, dtype: torch.dtype):
+    transformer = TRANSFORMERS[name]()
+    g = torch.Generator().manual_seed(0)
+    theta = torch.randn(4096, transformer.n_params, generator=g, dtype=dtype)
+    z = 2 * torch.randn(4096, generator=g, dtype=dtype)
+    x, ladj = transformer.forward(z, theta)
+    z_back, ladj_inv = transformer.inverse(x, theta)
+    assert (z_back - z).abs().max() <= (1e-5 if dtype == torch.float32 else 1e-10)
+    assert torch.allclose(ladj, -ladj_inv, atol=1e-4)
+    jac = torch.autograd.functional.jacobian(lambda v: transformer.forward(v, theta[:8])[0], z[:8])
+    assert torch.allclose(ladj[:8], torch.log(torch.diagonal(jac).abs()), atol=1e-5)
+
+
+def test_nlsq_extreme_parameters_stay_monotone_and_invertible():
+    theta = torch.tensor([[0.0, -8.0, 30.0, 8.0, 0.0], [5.0, 6.0, -30.0, -8.0, 3.0]]).double()
+    z = torch.linspace(-20, 20, 20001, dtype=torch.float64)
+    x, ladj = NLSQ().forward(z[:, None], theta)
+    assert (x.diff(dim=0) > 0).all() and torch.isfinite(ladj).all()
+    assert (NLSQ().inverse(x, theta)[0] - z[:, None]).abs().max() < 1e-9
+
+
+def test_nlsq_inverse_gradient():
+    theta = torch.randn(6, 5, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, t: NLSQ().inverse(x, t), (x, theta))
+
+
+@pytest.mark.parametrize("name", list(TRANSFORMERS))
+def test_flow_log_det_is_the_jacobian(name: str):
+    flow = AutoregressiveFlow(7, 2, name, n_transforms=3, hidden=16, depth=2, context=8,
+                              made_hidden=16).double()
+    s, x = torch.randn(4, 7, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64)
+
+    def to_base(x_row: torch.Tensor, s_row: torch.Tensor) -> torch.Tensor:
+        x_row = x_row[None]
+        return flow.inverse(x_row, flow.params(s_row[None], x_row))[0][0]
+
+    z, ladj = flow.inverse(x, flow.params(s, x))
+    for i in range(4):
+        jac = torch.autograd.functional.jacobian(lambda v, i=i: to_base(v, s[i]), x[i])
+        assert jac[0, 1] == 0  # autoregressive: z_lon ignores x_lat
+        assert torch.allclose(torch.linalg.slogdet(jac)[1], ladj[i].sum(), atol=1e-8)
+    theta = flow.params(s, x)
+    assert torch.allclose(flow.forward(z, theta)[0], x, atol=1e-8)
+    assert torch.allclose(flow.generate(s, z), x, atol=1e-8)
+
+
+def test_affine_identity_at_zero():
+    x, ladj = Affine().forward(torch.tensor([1.5]), torch.zeros(1, 2))
+    assert torch.allclose(x, torch.tensor([1.5 * (1 + 1e-3)])) and ladj.abs().max() < 1e-3
+
+
+# AQF alpha sampling ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("scheme", ALPHA_SAMPLING)
+def test_alpha_sampling_is_unbiased(scheme: str):
+    alphas, w = sample_alphas((50_000, 8), scheme, generator=torch.Generator().manual_seed(0))
+    assert ((alphas > 0) & (alphas < 1)).all()
+    for power, exact in [(0, 1.0), (1, 0.5), (2, 1 / 3)]:
+        assert (w * alphas**power).mean().item() == pytest.approx(exact, abs=3e-3)
+    if scheme == "tail":
+        assert (alphas > 0.999).float().mean() > 5 * 0.001
+
+
+def test_registry_errors():
+    norm = Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0])
+    with pytest.raises(TailqError, match="unknown model kind"):
+        build_model("gan", 5, 1, norm)
+    with pytest.raises(TailqError, match="unknown hyperparameters"):
+        build_model("dgp", 5, 1, norm, widht=3)
+    with pytest.raises(ValueError, match="normalizer"):
+        build_model("dgp", 7, 1, norm)
+    with pytest.raises(ValueError, match="alpha sampling"):
+        AQF(5, 1, norm, alpha_sampling="beta")
+
+
+def test_normalizer_from_manifest_and_constant_columns():
+    manifest = {"features": {"a": {"mean": 1.0, "std": 0.0}, "b": {"mean": 0.0, "std": 2.0}},
+                "actions": {"a_lon": {"mean": 0.1, "std": 0.5}}}
+    norm = Normalizer.from_manifest(manifest, ["b", "a"], ["a_lon"])
+    assert norm.feature_mean.tolist() == [0.0, 1.0] and norm.feature_std.tolist() == [2.0, 1.0]
+    assert Normalizer.from_dict(norm.to_dict()).to_dict() == norm.to_dict()
+
+
+# Fits ------------------------------------------------------------------------------------------
+
+FIT_FLOW = {"hidden": 32, "depth": 2, "n_transforms": 2, "context": 16, "made_hidden": 32}
+# (kind, D, hyperparameters, steps, learning rate). AQF learns a state-dependent spread more
+# slowly than the NLL models (see docs/models.md), so it gets more steps.
+FITS = {
+    "qr-1d": ("qr", 1, {**SMALL, "levels": [0.05, 0.5, 0.95]}, 400, 1e-2),
+    "qr-noncrossing-1d": (
+        "qr", 1, {**SMALL, "levels": [0.05, 0.5, 0.95], "noncrossing": True}, 400, 1e-2),
+    "qr-2d": ("qr", 2, {**SMALL, "levels": [0.05, 0.5, 0.95]}, 400, 1e-2),
+    "dgp-1d": ("dgp", 1, SMALL, 400, 1e-2),
+    "anf-affine-1d": ("anf", 1, {**SMALL_FLOW, "transformer": "affine"}, 400, 1e-2),
+    "anf-nlsq-1d": ("anf", 1, {**SMALL_FLOW, "transformer": "nlsq"}, 400, 1e-2),
+    "anf-nlsq-2d": ("anf", 2, {**FIT_FLOW, "transformer": "nlsq"}, 800, 5e-3),
+    "aqf-affine-1d": ("aqf", 1, {**FIT_FLOW, "transformer": "affine"}, 1000, 5e-3),
+    "aqf-nlsq-1d": (
+        "aqf", 1, {**FIT_FLOW, "transformer": "nlsq", "alpha_sampling": "tail"}, 1000, 5e-3),
+    "aqf-nlsq-2d": ("aqf", 2, {**FIT_FLOW, "transformer": "nlsq", "n_alpha": 16,
+                               "alpha_sampling": "stratified"}, 1000, 5e-3),
+}
+
+
+@pytest.mark.parametrize("case", list(FITS))
+def test_fit_recovers_known_quantiles(case: str):
+    kind, d, hparams, steps, lr = FITS[case]
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    norm = Normalizer.from_data(*draw(10_000, d, g))
+    model = build_model(kind, n_features(d), d, norm, **hparams)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
+    for _ in range(steps):
+        loss = model.loss(*draw(256, d, g))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+    s, a = draw(1000, d, g)
+    alphas = torch.tensor([0.05, 0.5, 0.95])
+    with torch.no_grad():
+        error = (model.quantiles(s, alphas, a_cond=a) - true_quantiles(s, a, alphas)).abs()
+    # The conditional spread ranges over [0.5, ~2]; the marginal quantiles miss by ~0.8.
+    assert error.mean(0).max() < 0.2, error.mean(0)
+    assert math.isfinite(model.loss(s, a).item())

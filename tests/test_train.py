@@ -1,0 +1,106 @@
+"""train: every method from the CLI config, run directories, resume, NaN guard, sweeps."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+from conftest import TINY_DATA, compose, last_output, run_cli
+
+from tailq.errors import TailqError
+from tailq.models import load_model
+from tailq.train import run as train_run
+
+FAST = ["trainer.epochs=2", "trainer.batch_size=128", "progress=false", "trainer.threads=1"]
+METHODS = [
+    ("qr", None, "1d"), ("dgp", None, "1d"), ("anf", "affine", "1d"), ("anf", "nlsq", "1d"),
+    ("aqf", "affine", "1d"), ("aqf", "nlsq", "1d"), ("anf", "nlsq", "2d"), ("aqf", "affine", "2d"),
+]
+
+
+def _train(tmp: Path, *overrides: str) -> Path:
+    cfg = compose("train", [*TINY_DATA, f"paths.root={tmp}", *FAST, *overrides])
+    return train_run(cfg)
+
+
+@pytest.mark.parametrize(("kind", "coupling", "features"), METHODS,
+                         ids=[f"{k}-{c}-{f}" for k, c, f in METHODS])
+def test_every_method_trains_into_a_run_dir(kind, coupling, features, tmp_path: Path):
+    extra = [f"coupling={coupling}"] if coupling else []
+    run_dir = _train(tmp_path, f"model={kind}", f"features={features}", *extra)
+    for name in ("config.yaml", "summary.json", "metrics.csv", "model.pt", "last.pt"):
+        assert (run_dir / name).is_file(), name
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["model"] == kind and summary["feature_set"] == features
+    assert summary["coupling"] == coupling
+    assert list(summary["val_pinball"]) == ["0.001", "0.01", "0.05", "0.25", "0.5", "0.75", "0.95",
+                                            "0.99", "0.999"]
+    assert all(v > 0 for v in summary["val_pinball"].values())
+    assert len(pd.read_csv(run_dir / "metrics.csv")) == summary["epochs_run"] == 2
+    model = load_model(run_dir / "model.pt")
+    q = model.quantiles(torch.zeros(3, model.n_features) + 20.0, [0.05, 0.5],
+                        a_cond=torch.zeros(3, model.n_actions))
+    assert q.shape == (3, 2, model.n_actions)
+
+
+def test_runs_are_never_overwritten(tmp_path: Path):
+    first, second = _train(tmp_path), _train(tmp_path)
+    assert first != second and first.parent == second.parent
+
+
+def test_same_seed_same_numbers(tmp_path: Path):
+    a = json.loads((_train(tmp_path / "a", "model=aqf") / "summary.json").read_text())
+    b = json.loads((_train(tmp_path / "b", "model=aqf") / "summary.json").read_text())
+    assert a["val_pinball"] == b["val_pinball"]
+
+
+def test_nan_guard_keeps_last_good_checkpoint(tmp_path: Path, monkeypatch):
+    from tailq.models.dgp import DGP
+
+    original, calls = DGP.loss, []
+
+    def exploding(self, s, a):
+        calls.extend([1] if self.training else [])
+        loss = original(self, s, a)
+        return loss * float("nan") if len(calls) > 8 else loss
+
+    monkeypatch.setattr(DGP, "loss", exploding)
+    with pytest.raises(TailqError, match="non-finite training loss at epoch 2"):
+        _train(tmp_path, "model=dgp", "trainer.batch_size=64")
+    (run_dir,) = (tmp_path / "train").iterdir()
+    state = torch.load(run_dir / "last.pt", weights_only=True)
+    assert state["epoch"] == 1 and (run_dir / "model.pt").is_file()
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path: Path):
+    common = [*TINY_DATA, *FAST[1:], "model=anf", "coupling=nlsq"]
+    full = last_output(run_cli("train", *common, "trainer.epochs=4", f"paths.root={tmp_path / 'a'}",
+                               cwd=tmp_path))
+    part = last_output(run_cli("train", *common, "trainer.epochs=2", f"paths.root={tmp_path / 'b'}",
+                               cwd=tmp_path))
+    resumed = last_output(run_cli("train", f"resume={part}", "trainer.epochs=4", cwd=tmp_path))
+    assert resumed == part
+    cols = ["epoch", "train_loss", "val_loss"]
+    pd.testing.assert_frame_equal(pd.read_csv(full / "metrics.csv")[cols],
+                                  pd.read_csv(part / "metrics.csv")[cols])
+    summary = lambda d: json.loads((d / "summary.json").read_text())["val_pinball"]  # noqa: E731
+    assert summary(full) == summary(part)
+
+
+def test_cli_sweep_puts_runs_in_one_dir(tmp_path: Path):
+    proc = run_cli("train", "-m", "model=anf,aqf", "coupling=affine,nlsq", *TINY_DATA,
+                   "trainer.epochs=1", "progress=false", f"paths.root={tmp_path}", cwd=tmp_path)
+    outputs = [Path(x.removeprefix("output: ")) for x in proc.stdout.splitlines()
+               if x.startswith("output: ")]
+    assert len(outputs) == 4 and len({o.parent for o in outputs}) == 1
+    names = {json.loads((o / "summary.json").read_text())["name"] for o in outputs}
+    assert names == {"ANF-affine", "ANF-nlsq", "AQF-affine", "AQF-nlsq"}
+
+
+def test_unknown_model_is_a_clear_error(tmp_path: Path):
+    proc = run_cli("train", *TINY_DATA, "model=qr", "+model.hparams.widht=3",
+                   f"paths.root={tmp_path}", cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and "unknown hyperparameters ['widht']" in proc.stderr
