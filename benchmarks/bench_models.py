@@ -23,10 +23,11 @@ METHODS = {
     "ANF-nlsq": ["model=anf", "coupling=nlsq"],
     "AQF-affine": ["model=aqf", "coupling=affine"],
     "AQF-nlsq": ["model=aqf", "coupling=nlsq"],
-    "AQF-nlsq uniform": ["model=aqf", "coupling=nlsq", "+model.hparams.alpha_sampling=uniform"],
+    "AQF-nlsq uniform": ["model=aqf", "coupling=nlsq", "model.hparams.alpha_sampling=uniform"],
     "AQF-nlsq stratified": ["model=aqf", "coupling=nlsq",
-                            "+model.hparams.alpha_sampling=stratified"],
-    "AQF-nlsq tail": ["model=aqf", "coupling=nlsq", "+model.hparams.alpha_sampling=tail"],
+                            "model.hparams.alpha_sampling=stratified"],
+    "AQF-nlsq tail": ["model=aqf", "coupling=nlsq", "model.hparams.alpha_sampling=tail"],
+    "AQF-nlsq x8": ["model=aqf", "coupling=nlsq", "model.hparams.n_alpha=8"],
 }
 
 
@@ -83,11 +84,11 @@ def _lightgbm(prepared, scorer: Scorer) -> tuple[np.ndarray, float]:
     xv, yv = val[prepared.feature_names].to_numpy(), val["a_lon"].to_numpy()
     preds, start = [], time.perf_counter()
     for alpha in LEVELS:
-        params = {"objective": "quantile", "alpha": alpha, "learning_rate": 0.05,
+        params = {"objective": "quantile", "alpha": alpha, "learning_rate": 0.1,
                   "num_leaves": 63, "min_data_in_leaf": 50, "num_threads": 2, "verbose": -1}
-        booster = lgb.train(params, lgb.Dataset(x, y), num_boost_round=2000,
+        booster = lgb.train(params, lgb.Dataset(x, y), num_boost_round=1000,
                             valid_sets=[lgb.Dataset(xv, yv)],
-                            callbacks=[lgb.early_stopping(50, verbose=False)])
+                            callbacks=[lgb.early_stopping(30, verbose=False)])
         preds.append(booster.predict(scorer.features, num_iteration=booster.best_iteration))
     seconds = time.perf_counter() - start
     return _pinball(scorer.actions, np.stack(preds, 1), np.array(LEVELS)), seconds
@@ -147,8 +148,9 @@ def main(recordings: int, minutes: float, epochs: int, patience: int, methods: l
         if lightgbm:
             lgb_loss, lgb_seconds = _lightgbm(prepared, scorer)
             qr_seconds = summaries.get("QR", {}).get("train_seconds", float("nan"))
-            lines += ["", "Peer: LightGBM objective=quantile, one model per level (2000 trees"
-                      " max, early stopping on val):", "", header, rule,
+            lines += ["", "Peer: LightGBM objective=quantile, one model per level (learning"
+                      " rate 0.1, 63 leaves, up to 1000 trees, early stopping on val):", "",
+                      header, rule,
                       _row("LightGBM", lgb_loss), _row("tailq QR", losses.get("QR", lgb_loss)),
                       _row("LightGBM / oracle", lgb_loss / scorer.oracle, "{:.3f}"), "",
                       f"Fit time for the 9 levels: LightGBM {lgb_seconds:.0f} s, tailq QR"

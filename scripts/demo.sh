@@ -5,11 +5,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$PWD/.venv/bin:$PATH"
 root=${TAILQ_DEMO_ROOT:-demo_outputs}
-epochs=${TAILQ_DEMO_EPOCHS:-8}
-last_output() { sed -n 's/^output: //p' | tail -n 1; }
+epochs=${TAILQ_DEMO_EPOCHS:-20}
+# Run a tailq subcommand, show its stdout, and keep the path of its last `output:` line in $out.
+step() { local log; log=$(tailq "$@"); printf '%s\n' "$log"; out=$(sed -n 's/^output: //p' <<< "$log" | tail -n 1); }
 
 echo "== 1/4 prepare: known-truth recordings (data=synthetic) -> versioned dataset"
-dataset=$(tailq prepare paths.root="$root" | tee /dev/stderr | last_output)
+step prepare paths.root="$root"
+dataset=$out
 
 echo "== 2/4 train: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq ($epochs epochs, 2 at a time)"
 printf '%s\n' "model=qr" "model=dgp" "model=anf coupling=affine" "model=anf coupling=nlsq" \
@@ -19,13 +21,13 @@ printf '%s\n' "model=qr" "model=dgp" "model=anf coupling=affine" "model=anf coup
 runs=$(paste -sd, "$root/demo_runs.txt")
 
 echo "== 3/4 report: Table I with oracle ratios, calibration and figures"
-report=$(tailq report "runs=[$runs]" paths.root="$root" progress=false | tee /dev/stderr |
-  last_output)
+step report "runs=[$runs]" paths.root="$root" progress=false
+report=$out
 
 echo "== 4/4 rollout: QR in closed loop at alpha = 0.5, 0.75, 0.95, 0.99 (+ sampled, IDM)"
 qr_run=$(grep -- '-QR-1d-' "$root/demo_runs.txt" | head -n 1)
-rollout=$(tailq rollout run="'$qr_run'" paths.root="$root" rollout.scenarios=20 progress=false |
-  tee /dev/stderr | last_output)
+step rollout run="'$qr_run'" paths.root="$root" rollout.scenarios=20 progress=false
+rollout=$out
 
 echo
 echo "dataset: $dataset"

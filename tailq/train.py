@@ -113,6 +113,11 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
     s_val, a_val = val
     optimizer = torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
                                  weight_decay=float(tcfg.weight_decay))
+    # Pinball losses are not smooth: a constant step size stalls around the optimum, so the
+    # step is halved whenever validation stops improving for lr_patience epochs.
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimizer, factor=float(tcfg.get("lr_factor", 0.5)),
+        patience=int(tcfg.get("lr_patience", 2)))
     order = torch.Generator().manual_seed(int(tcfg.seed) + 1)
     n_slots = len(model.hparams["levels"]) if _independent_qr(model) else 1
     if resume_state is None:
@@ -122,6 +127,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
         state = resume_state
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optim"])
+        scheduler.load_state_dict(state["scheduler"])
         order.set_state(state["order_rng"])
         torch.set_rng_state(state["torch_rng"])
     batch, epochs, patience = int(tcfg.batch_size), int(tcfg.epochs), int(tcfg.patience)
@@ -158,6 +164,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
             if not torch.isfinite(val).all():
                 raise TailqError(f"non-finite validation loss at epoch {epoch}; training stopped."
                                  f" The last good checkpoint is {run_dir / 'last.pt'}")
+            scheduler.step(float(val.sum()))
             improved = False
             for k in range(n_slots):
                 if state["bad_epochs"][k] >= patience:
@@ -180,6 +187,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                 save_model(_best_model(model, state["best"]), run_dir / "model.pt")
             _checkpoint(run_dir / "last.pt", {
                 **state, "model": model.state_dict(), "optim": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
                 "order_rng": order.get_state(), "torch_rng": torch.get_rng_state()})
             _write_history(run_dir, state["history"])
             bar.update(task, completed=epoch, info=f"loss {total / seen:.4f}  val"

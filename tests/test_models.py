@@ -19,7 +19,7 @@ from tailq.models import (
     load_model,
     save_model,
 )
-from tailq.models.aqf import ALPHA_SAMPLING, sample_alphas
+from tailq.models.aqf import sample_alphas
 from tailq.models.flow import AutoregressiveFlow
 from tailq.models.transforms import NLSQ, TRANSFORMERS, Affine
 
@@ -243,7 +243,7 @@ def test_affine_identity_at_zero():
 # AQF alpha sampling ----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("scheme", ALPHA_SAMPLING)
+@pytest.mark.parametrize("scheme", ["uniform", "stratified", "tail"])
 def test_alpha_sampling_is_unbiased(scheme: str):
     alphas, w = sample_alphas((50_000, 8), scheme, generator=torch.Generator().manual_seed(0))
     assert ((alphas > 0) & (alphas < 1)).all()
@@ -251,6 +251,19 @@ def test_alpha_sampling_is_unbiased(scheme: str):
         assert (w * alphas**power).mean().item() == pytest.approx(exact, abs=3e-3)
     if scheme == "tail":
         assert (alphas > 0.999).float().mean() > 5 * 0.001
+
+
+def test_logit_sampling_estimates_the_tail_weighted_integral():
+    eps = 1e-3
+    alphas, w = sample_alphas((200_000, 4), "logit", generator=torch.Generator().manual_seed(0),
+                              tail_eps=eps)
+    assert alphas.min() >= eps * 0.999 and alphas.max() <= 1 - eps * 0.999 and (w == 1).all()
+    z = 2 * math.log((1 - eps) / eps)
+    # E[f(alpha)] = int f / (Z alpha (1 - alpha)); with f = alpha (1 - alpha) it is (1 - 2 eps) / Z
+    assert (alphas * (1 - alphas)).mean().item() == pytest.approx((1 - 2 * eps) / z, rel=1e-2)
+    # every decade of the lower tail gets about as many draws as the next one toward the centre
+    decade = lambda lo, hi: ((alphas > lo) & (alphas <= hi)).float().mean().item()  # noqa: E731
+    assert decade(1e-3, 1e-2) == pytest.approx(decade(1e-2, 1e-1), rel=0.1)
 
 
 def test_registry_errors():

@@ -1,6 +1,8 @@
 epochs: 40
 batch_size: 1024
 lr: 1.0e-3
+lr_patience: 2  # epochs without a better validation loss before the learning rate is halved
+lr_factor: 0.5
 weight_decay: 0.0
 patience: 5  # epochs without a better validation loss before stopping (per level for QR)
 seed: 0

@@ -159,7 +159,7 @@ def recording_samples(
     action_row = action_row.clip(0, len(t) - 1)
     keep = (
         following
-        & np.isin(cls, filters.classes)
+        & np.isin(np.char.lower(cls.astype(str)), [c.lower() for c in filters.classes])
         & (_episode_length(t) >= min_rows)
         & ~_near_lane_change(t, margin)
         & (frames % filters.stride == 0)

@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.csv as pa_csv
 
 from tailq.data.features import V_EGO_MIN, state_features
+from tailq.data.highd import RECORDING_META_COLUMNS, TRACKS_COLUMNS, TRACKS_META_COLUMNS
 from tailq.data.synthetic_model import (
     DEFAULT_PARAMS,
     GENERATOR,
@@ -55,23 +56,6 @@ __all__ = [
 VERSION = 1
 FRAME_RATE = 25  # Hz
 DT = 1.0 / FRAME_RATE  # s
-
-TRACKS_COLUMNS = (
-    "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
-    "yAcceleration", "frontSightDistance", "backSightDistance", "dhw", "thw", "ttc",
-    "precedingXVelocity", "precedingId", "followingId", "leftPrecedingId", "leftAlongsideId",
-    "leftFollowingId", "rightPrecedingId", "rightAlongsideId", "rightFollowingId", "laneId",
-)
-TRACKS_META_COLUMNS = (
-    "id", "width", "height", "initialFrame", "finalFrame", "numFrames", "class",
-    "drivingDirection", "traveledDistance", "minXVelocity", "maxXVelocity", "meanXVelocity",
-    "minDHW", "minTHW", "minTTC", "numLaneChanges",
-)
-RECORDING_META_COLUMNS = (
-    "id", "frameRate", "locationId", "speedLimit", "month", "weekDay", "startTime", "duration",
-    "totalDrivenDistance", "totalDrivenTime", "numVehicles", "numCars", "numTrucks",
-    "upperLaneMarkings", "lowerLaneMarkings",
-)
 
 SIM_DEFAULTS: dict[str, float] = {
     "road_length": 420.0,  # m, recorded section

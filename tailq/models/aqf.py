@@ -14,7 +14,7 @@ from tailq.models.registry import register
 
 __all__ = ["AQF", "ALPHA_SAMPLING", "sample_alphas"]
 
-ALPHA_SAMPLING = ("uniform", "stratified", "tail")
+ALPHA_SAMPLING = ("uniform", "stratified", "tail", "logit")
 
 # Keeps Φ⁻¹(α) finite: float32 rounds 1 - 1e-7 to 1.
 _ALPHA_CLAMP = 1e-6
@@ -26,6 +26,7 @@ def sample_alphas(
     tail_mix: float = 0.5,
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
+    tail_eps: float = 1e-4,
 ) -> tuple[Tensor, Tensor]:
     r"""Quantile levels and weights for a Monte Carlo estimate of :math:`\int_0^1 f(\alpha)\,
     d\alpha \approx \frac1M \sum_m w_m f(\alpha_m)` over the last axis (size :math:`M`).
@@ -37,8 +38,15 @@ def sample_alphas(
       :math:`w = 1 / q(\alpha) \leq 1 / \lambda`. The arcsine component puts
       :math:`\approx 2\sqrt{\epsilon}/\pi` of the draws beyond :math:`1 - \epsilon` (20× the
       uniform share at :math:`\epsilon = 10^{-3}`), where uniform draws rarely land.
+    * ``logit``: :math:`\operatorname{logit} \alpha \sim U(\pm \operatorname{logit}(1 -
+      \epsilon))` with :math:`\epsilon` = ``tail_eps`` and :math:`w = 1`: equal draws per unit
+      of log-odds, so each decade of the tails gets as many draws as the centre.
 
-    All three are unbiased.
+    The first three are unbiased for the plain integral. ``logit`` estimates the *weighted*
+    integral :math:`\int_\epsilon^{1-\epsilon} f(\alpha) / (Z \alpha (1 - \alpha))\,
+    d\alpha` instead (:math:`Z = 2 \operatorname{logit}(1 - \epsilon)`): for the pinball loss
+    a positive weight per level keeps every level's minimiser the true quantile, so the objective
+    stays proper while the tails get a gradient scale comparable to the centre's.
 
     Example:
         >>> g = torch.Generator().manual_seed(0)
@@ -62,6 +70,11 @@ def sample_alphas(
         u = torch.where(pick, u, arcsine).clamp(_ALPHA_CLAMP, 1 - _ALPHA_CLAMP)
         beta = 1 / (math.pi * torch.sqrt(u * (1 - u)))
         weights = 1 / (tail_mix + (1 - tail_mix) * beta)
+    elif scheme == "logit":
+        if not 0 < tail_eps < 0.5:
+            raise ValueError(f"tail_eps must be in (0, 0.5), got {tail_eps}")
+        edge = math.log((1 - tail_eps) / tail_eps)
+        u = torch.sigmoid((2 * u - 1) * edge)
     return u.clamp(_ALPHA_CLAMP, 1 - _ALPHA_CLAMP), weights
 
 
@@ -83,8 +96,9 @@ class AQF(FlowModel):
         n_actions: The number of action dimensions :math:`D`.
         norm: The train-split normalisation.
         n_alpha: The number of levels per sample and dimension.
-        alpha_sampling: ``"uniform"``, ``"stratified"`` or ``"tail"``.
+        alpha_sampling: ``"uniform"``, ``"stratified"``, ``"tail"`` or ``"logit"``.
         tail_mix: The uniform share :math:`\lambda` of the ``tail`` proposal.
+        tail_eps: The outermost level :math:`\epsilon` of the ``logit`` scheme.
         **flow: The flow's hyperparameters, as for :class:`~tailq.models.anf.ANF`.
 
     Example:
@@ -110,9 +124,10 @@ class AQF(FlowModel):
         context: int = 32,
         made_hidden: int = 64,
         made_depth: int = 2,
-        n_alpha: int = 8,
-        alpha_sampling: str = "uniform",
+        n_alpha: int = 16,
+        alpha_sampling: str = "logit",
         tail_mix: float = 0.5,
+        tail_eps: float = 1e-4,
     ) -> None:
         super().__init__(
             n_features, n_actions, norm, transformer, n_transforms, hidden, depth, context,
@@ -121,9 +136,10 @@ class AQF(FlowModel):
         if n_alpha < 1:
             raise ValueError(f"need n_alpha >= 1, got {n_alpha}")
         # Fail at construction, not at the first training step.
-        sample_alphas((1, n_alpha), alpha_sampling, tail_mix)
+        sample_alphas((1, n_alpha), alpha_sampling, tail_mix, tail_eps=tail_eps)
         self.hparams |= {
             "n_alpha": n_alpha, "alpha_sampling": alpha_sampling, "tail_mix": tail_mix,
+            "tail_eps": tail_eps,
         }
 
     def loss(self, s: Tensor, a: Tensor, generator: torch.Generator | None = None) -> Tensor:
@@ -132,7 +148,7 @@ class AQF(FlowModel):
         n, d = a.shape
         alphas, weights = sample_alphas(
             (n, d, self.hparams["n_alpha"]), self.hparams["alpha_sampling"],
-            self.hparams["tail_mix"], generator, s.device,
+            self.hparams["tail_mix"], generator, s.device, self.hparams["tail_eps"],
         )
         alphas, weights = alphas.transpose(1, 2), weights.transpose(1, 2)  # (N, M, D)
         x = self.norm.actions(a)  # (N, D)

@@ -84,6 +84,7 @@ def plot_summary(summary: list[dict], title: str, path: Path) -> Path:
         ax.set_xlabel("quantile level α")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
+    ax_c.set_ylim(0.0, max(0.05, ax_c.get_ylim()[1]))  # a rate: never below 0
     ax_c.legend(fontsize=8)
     fig.suptitle(title)
     return save_figure(fig, path)

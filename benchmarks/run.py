@@ -1,0 +1,64 @@
+"""``make bench``: run every benchmark and write their results to docs/benchmarks.md."""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tailq.runs import atomic_write_text, git_sha
+
+ROOT = Path(__file__).resolve().parent.parent
+QUICK = os.environ.get("BENCH_QUICK") == "1"  # a scaled-down pass to check that benches run
+
+# (title, module, arguments, markdown output?) — each runs in its own process, one at a time
+BENCHES = [
+    ("prepare at highD scale vs a bare pyarrow read", "benchmarks.bench_prepare",
+     ["--recordings", "2", "--minutes", "2", "--repeats", "1"] if QUICK else
+     ["--recordings", "10", "--minutes", "15", "--repeats", "3"], True),
+    ("models: oracle ratios, batched QR, LightGBM peer, throughput", "benchmarks.bench_models",
+     ["--recordings", "1", "--minutes", "2", "--epochs", "2", "--methods", "QR", "DGP"] if QUICK
+     else ["--recordings", "5", "--minutes", "15", "--epochs", "30", "--patience", "4",
+           "--methods", "QR", "DGP", "ANF-affine", "ANF-nlsq", "AQF-affine", "AQF-nlsq",
+           "AQF-nlsq uniform", "AQF-nlsq tail", "AQF-nlsq x8"], True),
+    ("evaluate: 1 M rows x 9 levels x 6 models", "benchmarks.bench_evaluate",
+     ["--rows", "100000", "--real-rows", "10000", "--repeats", "1"] if QUICK else [], True),
+    ("rollout engines: highway-env vs batched", "benchmarks.bench_rollout",
+     ["--scenarios", "5", "--repeats", "1"] if QUICK else [], False),
+]
+
+
+def main() -> int:
+    sections = [
+        "# Benchmarks",
+        "",
+        f"Made by `make bench` (`python -m benchmarks.run`) on {time.strftime('%Y-%m-%d')},"
+        f" tailq {git_sha()}, Python {platform.python_version()}, {os.cpu_count()} cores."
+        " The machine is shared and noisy: compare ratios measured side by side in one run,"
+        " not absolute times across runs.",
+    ]
+    for title, module, args, markdown in BENCHES:
+        command = " ".join([f"python -m {module}", *(f"'{a}'" if " " in a else a for a in args)])
+        print(f"== {title}: {command}", flush=True)
+        start = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT,
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(proc.stdout[-3000:], proc.stderr[-3000:], file=sys.stderr)
+            return proc.returncode
+        body = proc.stdout.strip()
+        if not markdown:
+            body = f"```\n{body}\n```"
+        sections += ["", f"## {title}", "", f"`{command}` ({time.perf_counter() - start:.0f} s)",
+                     "", body]
+        print(body, flush=True)
+    if not QUICK:
+        atomic_write_text(ROOT / "docs" / "benchmarks.md", "\n".join(sections) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
