@@ -7,7 +7,9 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from statistics import NormalDist
 
+import numpy as np
 import pytest
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -62,3 +64,9 @@ def tiny_prepared(tmp_path: Path):
 
     cfg = compose("prepare", [*TINY_DATA, f"paths.root={tmp_path}", "progress=false"])
     return prepare_dataset(cfg, progress=False)
+
+
+_STANDARD_NORMAL = NormalDist()
+norm_ppf = np.vectorize(_STANDARD_NORMAL.inv_cdf, otypes=[float])  # Φ⁻¹, without scipy
+norm_cdf = np.vectorize(_STANDARD_NORMAL.cdf, otypes=[float])
+norm_pdf = np.vectorize(_STANDARD_NORMAL.pdf, otypes=[float])

@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from scipy.stats import norm as gaussian
+from conftest import norm_ppf
 
 from tailq import tables
 from tailq.data.features import ACTION_SETS, FEATURE_SETS
@@ -71,7 +71,7 @@ class GaussianOracle:
     def quantiles(self, features, alphas, a_cond=None, feature_set="1d"):
         mu, sigma = _truth(features)
         d = len(ACTION_SETS[feature_set])
-        z = gaussian.ppf(np.asarray(alphas))[None, :, None]  # (1, L, 1)
+        z = norm_ppf(np.asarray(alphas))[None, :, None]  # (1, L, 1)
         return np.repeat(mu[:, None] + sigma[:, None] * z, d, axis=2)[..., :d]
 
 

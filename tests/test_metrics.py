@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.stats import norm
+from conftest import norm_cdf, norm_pdf, norm_ppf
 
 from tailq import metrics as M
 
@@ -25,7 +25,7 @@ def test_pinball_mean_is_minimised_by_the_true_quantile():
     rng = np.random.default_rng(0)
     a = rng.standard_normal((200_000, 1))
     alphas = np.array([0.01, 0.5, 0.99])
-    exact = norm.ppf(alphas)
+    exact = norm_ppf(alphas)
     best = M.pinball(a, np.broadcast_to(exact[None, :, None], (len(a), 3, 1)), alphas).mean(0)
     for shift in (-0.1, 0.1):
         worse = M.pinball(a, np.broadcast_to((exact + shift)[None, :, None], (len(a), 3, 1)),
@@ -48,9 +48,9 @@ def test_crps_estimate_matches_the_gaussian_closed_form():
     rng = np.random.default_rng(1)
     y = rng.normal(0.3, 1.5, (500, 1))
     grid = M.crps_grid(999)
-    q = norm.ppf(grid)[None, :, None] * np.ones((500, 1, 1))  # N(0, 1) forecast
+    q = norm_ppf(grid)[None, :, None] * np.ones((500, 1, 1))  # N(0, 1) forecast
     z = y[:, 0]
-    exact = z * (2 * norm.cdf(z) - 1) + 2 * norm.pdf(z) - 1 / np.sqrt(np.pi)
+    exact = z * (2 * norm_cdf(z) - 1) + 2 * norm_pdf(z) - 1 / np.sqrt(np.pi)
     estimate = M.crps_from_quantiles(y, q)[:, 0]
     assert estimate == pytest.approx(exact, rel=0.01, abs=1e-3)
 
