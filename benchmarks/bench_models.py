@@ -103,7 +103,7 @@ def main(recordings: int, minutes: float, epochs: int, patience: int, methods: l
     from tailq.prepare import prepare_dataset
 
     torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory(dir=".") as tmp_name:
+    with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         generate(tmp / "rec", recordings, minutes * 60, seed=11)
         prepared = prepare_dataset(_compose("prepare", [

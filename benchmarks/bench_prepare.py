@@ -29,7 +29,7 @@ def generate(root: Path, recordings: int, minutes: float) -> int:
 
 
 def main(recordings: int = 10, minutes: float = 15.0, repeats: int = 3) -> str:
-    with tempfile.TemporaryDirectory(dir=".") as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "highd"
         root.mkdir()
         rows = generate(root, recordings, minutes)

@@ -1,4 +1,8 @@
-"""``make bench``: run every benchmark and write their results to docs/benchmarks.md."""
+"""``make bench``: run every benchmark and write their results to docs/benchmarks.md.
+
+``python -m benchmarks.run prepare rollout`` re-runs only the named sections (by module suffix)
+and keeps the others' last results, which are stored per section in docs/bench/.
+"""
 
 from __future__ import annotations
 
@@ -31,7 +35,10 @@ BENCHES = [
 ]
 
 
-def main() -> int:
+SECTIONS = ROOT / "docs" / "bench"
+
+
+def main(only: list[str]) -> int:
     sections = [
         "# Benchmarks",
         "",
@@ -41,6 +48,11 @@ def main() -> int:
         " not absolute times across runs.",
     ]
     for title, module, args, markdown in BENCHES:
+        stored = SECTIONS / f"{module.rsplit('_', 1)[-1]}.md"
+        if only and module.rsplit("_", 1)[-1] not in only:
+            if stored.is_file():
+                sections += ["", stored.read_text().strip()]
+            continue
         command = " ".join([f"python -m {module}", *(f"'{a}'" if " " in a else a for a in args)])
         print(f"== {title}: {command}", flush=True)
         start = time.perf_counter()
@@ -52,8 +64,11 @@ def main() -> int:
         body = proc.stdout.strip()
         if not markdown:
             body = f"```\n{body}\n```"
-        sections += ["", f"## {title}", "", f"`{command}` ({time.perf_counter() - start:.0f} s)",
-                     "", body]
+        section = "\n".join([f"## {title}", "", f"`{command}` ({time.perf_counter() - start:.0f} s,"
+                              f" {time.strftime('%Y-%m-%d %H:%M')}, tailq {git_sha()})", "", body])
+        if not QUICK:
+            atomic_write_text(stored, section + "\n")
+        sections += ["", section]
         print(body, flush=True)
     if not QUICK:
         atomic_write_text(ROOT / "docs" / "benchmarks.md", "\n".join(sections) + "\n")
@@ -61,4 +76,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

@@ -188,3 +188,18 @@ def test_malformation_cli_exit_2_nothing_written(break_it, edge_copy: Path, tmp_
     assert where in proc.stderr and what in proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
     assert not (out / "prepared").exists() or not any((out / "prepared").iterdir())
+
+
+def test_byte_order_mark_and_crlf_are_accepted(edge_copy: Path):
+    path = edge_copy / "01_tracks.csv"
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes().replace(b"\n", b"\r\n"))
+    rec = read_recording(edge_copy, 1)
+    assert tuple(rec.tracks.columns) == TRACKS_COLUMNS and len(rec.tracks) == 400
+
+
+def test_class_filter_ignores_case(edge_copy: Path):
+    meta = pd.read_csv(edge_copy / "01_tracksMeta.csv")
+    meta["class"] = meta["class"].str.lower()
+    meta.to_csv(edge_copy / "01_tracksMeta.csv", index=False)
+    samples, _ = recording_samples(read_recording(edge_copy, 1), "1d", LOOSE)
+    assert set(samples.vehicle_id) == {1, 4}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 import re
 from dataclasses import dataclass, field
@@ -105,9 +104,9 @@ def _read_bytes(path: Path) -> bytes:
         raise InputError(
             f"invalid UTF-8 byte 0x{data[err.start]:02x}", file=str(path), row=line - 1
         ) from None
-    if not data.strip():
+    if not data or data.isspace():
         raise InputError("file is empty", file=str(path))
-    return data
+    return data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte-order mark is not a column name
 
 
 def _locate_bad_row(data: bytes, path: Path, columns: tuple[str, ...]) -> InputError:
@@ -127,7 +126,8 @@ def _locate_bad_row(data: bytes, path: Path, columns: tuple[str, ...]) -> InputE
 def _parse_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     """Parse a highD CSV with its exact schema: every numeric column float64, finite, present."""
     data = _read_bytes(path)
-    header = data.split(b"\n", 1)[0].decode("utf-8").strip().lstrip("\ufeff").split(",")
+    end = data.find(b"\n")
+    header = data[: len(data) if end < 0 else end].decode("utf-8").strip().split(",")
     header = [h.strip() for h in header]
     missing = [c for c in columns if c not in header]
     if missing:
@@ -137,7 +137,7 @@ def _parse_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     types = {c: (pa.string() if c in _TEXT_COLUMNS else pa.float64()) for c in columns}
     try:
         table = pacsv.read_csv(
-            io.BytesIO(data),
+            pa.BufferReader(data),
             read_options=pacsv.ReadOptions(use_threads=True),
             convert_options=pacsv.ConvertOptions(
                 column_types=types, include_columns=list(columns), strings_can_be_null=False,
@@ -147,16 +147,20 @@ def _parse_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
         raise _explain_arrow_error(err, data, path, columns) from None
     if table.num_rows == 0:
         raise InputError("file has a header but no rows", file=str(path))
-    frame = table.to_pandas()
+    # Columns straight to numpy: pandas' own Arrow conversion costs as much as the parse.
+    frame = {}
     for col in columns:
+        column = table.column(col)
         if col in _TEXT_COLUMNS:
+            frame[col] = np.asarray(column.to_pylist(), dtype=object)
             continue
-        values = frame[col].to_numpy()
+        values = column.to_numpy()  # nulls (empty cells) become NaN
         bad = ~np.isfinite(values)
         if bad.any():
             row = int(np.argmax(bad)) + 1
             raise InputError("missing, NaN or infinite value", file=str(path), column=col, row=row)
-    return frame
+        frame[col] = values
+    return pd.DataFrame(frame, copy=False)
 
 
 def _explain_arrow_error(
@@ -166,7 +170,7 @@ def _explain_arrow_error(
     conversion = re.search(r"CSV conversion error to \w+: invalid value '([^']*)'", message)
     if conversion:
         table = pacsv.read_csv(
-            io.BytesIO(data),
+            pa.BufferReader(data),
             convert_options=pacsv.ConvertOptions(
                 column_types={c: pa.string() for c in columns}, include_columns=list(columns),
             ),

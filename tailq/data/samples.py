@@ -151,7 +151,7 @@ def recording_samples(
                          front_to_front=int((np.abs(front_gap - dhw) <= DHW_TOLERANCE).sum()))
 
     meta = rec.tracks_meta.set_index("id")
-    cls = meta["class"].reindex(ids).to_numpy()
+    kept_class = meta["class"].astype(str).str.lower().isin([c.lower() for c in filters.classes])
     margin = int(round(filters.lane_change_margin_s * rec.frame_rate))
     min_rows = int(np.ceil(filters.min_follow_s * rec.frame_rate))
     action_row = np.arange(len(t)) + filters.action_offset
@@ -159,7 +159,7 @@ def recording_samples(
     action_row = action_row.clip(0, len(t) - 1)
     keep = (
         following
-        & np.isin(np.char.lower(cls.astype(str)), [c.lower() for c in filters.classes])
+        & kept_class.reindex(ids).to_numpy()
         & (_episode_length(t) >= min_rows)
         & ~_near_lane_change(t, margin)
         & (frames % filters.stride == 0)
