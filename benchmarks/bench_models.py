@@ -18,6 +18,8 @@ from tailq.train import validation_pinball
 LEVELS = [0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999]
 METHODS = {
     "QR": ["model=qr"],
+    "QR noncrossing": ["model=qr", "model.hparams.noncrossing=true"],
+    "QR 2 threads": ["model=qr", "trainer.threads=2"],
     "DGP": ["model=dgp"],
     "ANF-affine": ["model=anf", "coupling=affine"],
     "ANF-nlsq": ["model=anf", "coupling=nlsq"],
@@ -147,14 +149,15 @@ def main(recordings: int, minutes: float, epochs: int, patience: int, methods: l
                       f" (speed-up {seq_seconds / batched:.1f}x)."]
         if lightgbm:
             lgb_loss, lgb_seconds = _lightgbm(prepared, scorer)
-            qr_seconds = summaries.get("QR", {}).get("train_seconds", float("nan"))
+            qr_seconds = {k: s["train_seconds"] for k, s in summaries.items() if k.startswith("QR")}
             lines += ["", "Peer: LightGBM objective=quantile, one model per level (learning"
                       " rate 0.1, 63 leaves, up to 1000 trees, early stopping on val):", "",
                       header, rule,
-                      _row("LightGBM", lgb_loss), _row("tailq QR", losses.get("QR", lgb_loss)),
+                      _row("LightGBM", lgb_loss),
+                      *(_row(f"tailq {k}", losses[k]) for k in qr_seconds),
                       _row("LightGBM / oracle", lgb_loss / scorer.oracle, "{:.3f}"), "",
-                      f"Fit time for the 9 levels: LightGBM {lgb_seconds:.0f} s, tailq QR"
-                      f" {qr_seconds:.0f} s."]
+                      f"Fit time for the 9 levels: LightGBM {lgb_seconds:.0f} s, "
+                      + ", ".join(f"tailq {k} {v:.0f} s" for k, v in qr_seconds.items()) + "."]
     return "\n".join(lines)
 
 

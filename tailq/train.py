@@ -95,6 +95,7 @@ def _best_model(model: QuantileModel, best: dict) -> QuantileModel:
     """The model assembled from the best validation state (per level for independent QR)."""
     out = copy.deepcopy(model)
     if _independent_qr(model):
+        out.set_trainable_levels(None)
         for level, state in enumerate(best["level_states"]):
             out.load_level_state(level, state)
     else:
@@ -131,6 +132,13 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
         order.set_state(state["order_rng"])
         torch.set_rng_state(state["torch_rng"])
     batch, epochs, patience = int(tcfg.batch_size), int(tcfg.epochs), int(tcfg.patience)
+
+    def freeze_stopped_levels() -> None:
+        if _independent_qr(model):  # a level that has early-stopped needs no more compute
+            model.set_trainable_levels(
+                [k for k in range(n_slots) if state["bad_epochs"][k] < patience])
+
+    freeze_stopped_levels()
     clip = float(tcfg.get("grad_clip", 10.0))
 
     columns = (TextColumn("train epoch {task.completed}/{task.total}"), BarColumn(),
@@ -179,6 +187,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                         state["best"]["state"] = copy.deepcopy(model.state_dict())
                 else:
                     state["bad_epochs"][k] += 1
+            freeze_stopped_levels()
             state["history"].append({"epoch": epoch, "train_loss": total / seen,
                                      "val_loss": float(val.sum()),
                                      "seconds": time.perf_counter() - start})

@@ -62,11 +62,17 @@ class StackedMLP(nn.Module):
     def n_stack(self) -> int:
         return self.weights[0].shape[0]
 
-    def forward(self, x: Tensor) -> Tensor:
-        """Evaluate every network on the same input (N, in) → (L, N, out)."""
-        h = x.expand(self.n_stack, *x.shape)  # (L, N, in)
+    def forward(self, x: Tensor, members: Tensor | None = None) -> Tensor:
+        """Evaluate every network (or only ``members``, (M,) indices) on the same input.
+
+        (N, in) → (L, N, out), or (M, N, out) with ``members``.
+        """
+        n_members = self.n_stack if members is None else len(members)
+        h = x.expand(n_members, *x.shape)  # (L, N, in)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if members is not None:
+                w, b = w[members], b[members]
             h = torch.baddbmm(b, h, w)  # (L, N, out_i)
             if i < last:
                 h = torch.relu(h)

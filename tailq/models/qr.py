@@ -82,6 +82,7 @@ class QR(QuantileModel):
         }
         n_levels = len(sorted_levels)
         self.median = min(range(n_levels), key=lambda i: abs(sorted_levels[i] - 0.5))
+        self._trainable: Tensor | None = None  # level indices that loss() trains; None = all
         # Dimension j sees the state and the actions before it.
         self.nets = nn.ModuleList(
             mlp(n_features + j, n_levels, hidden, depth) if noncrossing
@@ -118,8 +119,37 @@ class QR(QuantileModel):
         return loss.mean(0).sum(-1)
 
     def loss(self, s: Tensor, a: Tensor) -> Tensor:
-        """The sum over levels of :meth:`per_level_loss`."""
-        return self.per_level_loss(s, a).sum()
+        """The sum over levels of :meth:`per_level_loss` (over the trainable levels only)."""
+        if self._trainable is None:
+            return self.per_level_loss(s, a).sum()
+        self._check(s, a)
+        x = self.norm.actions(a)  # (N, D)
+        s_n = self.norm.features(s)
+        total = s.new_zeros(())
+        for j, net in enumerate(self.nets):
+            inputs = torch.cat([s_n, x[:, :j]], dim=-1)  # (N, F + j)
+            q = net(inputs, self._trainable)[..., 0]  # (M, N)
+            levels = self.levels[self._trainable, None]  # (M, 1)
+            total = total + pinball_loss(x[None, :, j], q, levels).mean(-1).sum()
+        return total
+
+    def set_trainable_levels(self, levels: Sequence[int] | None) -> None:
+        """Restrict :meth:`loss` to these level indices (None: all), e.g. the levels that have
+        not early-stopped yet, so that a stopped level costs no more compute.
+
+        Example:
+            >>> from tailq.models.normalizer import Normalizer
+            >>> model = QR(5, 1, Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0]), hidden=8, depth=1)
+            >>> s, a = torch.randn(16, 5), torch.randn(16, 1)
+            >>> full = model.per_level_loss(s, a)
+            >>> model.set_trainable_levels([0, 8])
+            >>> bool(torch.isclose(model.loss(s, a), full[[0, 8]].sum()))
+            True
+        """
+        if levels is not None and self.noncrossing:
+            raise ValueError("noncrossing QR shares its network across levels")
+        self._trainable = None if levels is None else torch.as_tensor(list(levels),
+                                                                      dtype=torch.long)
 
     def _level_index(self, alphas: Tensor) -> Tensor:
         match = torch.isclose(alphas[:, None], self.levels[None], rtol=0.0, atol=1e-9)  # (L', L)
