@@ -10,3 +10,4 @@ defaults:
   - _self_
 
 progress: true  # rich progress bar over recordings
+workers: 2  # recordings read in parallel processes; 1 = in this process

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the embedded default: known-truth recordings -> prepared dataset -> the paper's
-# six 1D methods -> Table I with oracle ratios and figures -> closed-loop rollouts of QR.
+# six 1D methods (and tailq's non-crossing QR) -> Table I with oracle ratios and figures ->
+# closed-loop rollouts of QR.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$PWD/.venv/bin:$PATH"
@@ -13,9 +14,10 @@ echo "== 1/4 prepare: known-truth recordings (data=synthetic) -> versioned datas
 step prepare paths.root="$root"
 dataset=$out
 
-echo "== 2/4 train: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq ($epochs epochs, 2 at a time)"
+echo "== 2/4 train: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq, QR-noncrossing"\
+  "($epochs epochs, 2 at a time)"
 printf '%s\n' "model=qr" "model=dgp" "model=anf coupling=affine" "model=anf coupling=nlsq" \
-  "model=aqf coupling=affine" "model=aqf coupling=nlsq" |
+  "model=aqf coupling=affine" "model=aqf coupling=nlsq" "model=qr model.hparams.noncrossing=true" |
   xargs -P 2 -I{} sh -c "tailq train dataset=$dataset paths.root=$root trainer.epochs=$epochs \
     progress=false {} | sed -n 's/^output: //p'" > "$root/demo_runs.txt"
 runs=$(paste -sd, "$root/demo_runs.txt")

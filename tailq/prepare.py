@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +65,14 @@ def _norm(frame: pd.DataFrame, names: list[str]) -> dict:
             for n in names}
 
 
+def _recording_task(root: Path, rec_id: int, feature_set: str,
+                    filters: SampleFilters) -> tuple[pd.DataFrame, DhwCheck, float]:
+    """Read, validate and sample one recording (runs in a worker process)."""
+    rec = read_recording(root, rec_id)
+    samples, check = recording_samples(rec, feature_set, filters)
+    return samples, check, rec.frame_rate
+
+
 def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
     """Prepare (or reuse) the dataset of ``cfg.data/features/split/balance``; returns it."""
     feature_set = str(cfg.features.name)
@@ -91,19 +101,31 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
     if (final / "manifest.json").is_file():
         return load_prepared(final)
 
-    parts, check, frame_rates = [], DhwCheck(), set()
+    workers = max(1, min(int(cfg.get("workers") or 1), len(ids)))
+    results: dict[int, tuple] = {}
     with Progress(TextColumn("prepare {task.description}"), BarColumn(), TextColumn(
             "{task.completed}/{task.total}"), TimeRemainingColumn(),
             console=Console(stderr=True), transient=True, disable=not progress) as bar:
         task = bar.add_task(str(root), total=len(ids))
-        for rec_id in ids:
-            rec = read_recording(root, rec_id)
-            samples, rec_check = recording_samples(rec, feature_set, filters)
-            parts.append(samples)
-            check.add(rec_check)
-            frame_rates.add(rec.frame_rate)
-            bar.advance(task)
-    samples = pd.concat(parts, ignore_index=True)
+        if workers == 1:
+            for rec_id in ids:
+                results[rec_id] = _recording_task(root, rec_id, feature_set, filters)
+                bar.advance(task)
+        else:
+            # Arrow parses with threads but the sample extraction is single-threaded numpy:
+            # recordings in parallel processes overlap the two.
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(workers, mp_context=context) as pool:
+                futures = {pool.submit(_recording_task, root, rec_id, feature_set, filters):
+                           rec_id for rec_id in ids}
+                for future in as_completed(futures):
+                    results[futures[future]] = future.result()
+                    bar.advance(task)
+    check, frame_rates = DhwCheck(), set()
+    for rec_id in ids:  # in id order, so the result does not depend on completion order
+        check.add(results[rec_id][1])
+        frame_rates.add(results[rec_id][2])
+    samples = pd.concat([results[rec_id][0] for rec_id in ids], ignore_index=True)
     if len(samples) == 0:
         raise TailqError(
             f"{root}: no vehicle-following rows pass the filters {settings['filters']}")

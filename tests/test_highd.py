@@ -203,3 +203,20 @@ def test_class_filter_ignores_case(edge_copy: Path):
     meta.to_csv(edge_copy / "01_tracksMeta.csv", index=False)
     samples, _ = recording_samples(read_recording(edge_copy, 1), "1d", LOOSE)
     assert set(samples.vehicle_id) == {1, 4}
+
+
+def test_error_in_a_worker_process_is_reported(edge_copy: Path, tmp_path: Path):
+    for name in ("tracks", "tracksMeta", "recordingMeta"):
+        text = (edge_copy / f"01_{name}.csv").read_text()
+        (edge_copy / f"02_{name}.csv").write_text(text.replace("\n1,25,", "\n2,25,", 1)
+                                                  if name == "recordingMeta" else text)
+    where, what = _frame_gap(edge_copy)
+    (edge_copy / "01_tracks.csv").rename(edge_copy / "02_tracks.csv.broken")
+    (edge_copy / "02_tracks.csv").rename(edge_copy / "01_tracks.csv")
+    (edge_copy / "02_tracks.csv.broken").rename(edge_copy / "02_tracks.csv")
+    out = tmp_path / "out"
+    proc = run_cli("prepare", "data=highd", f"data.root={edge_copy}", f"paths.root={out}",
+                   "workers=2", cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "02_tracks.csv" in proc.stderr and where in proc.stderr and what in proc.stderr
+    assert not (out / "prepared").exists() or not any((out / "prepared").iterdir())

@@ -93,10 +93,8 @@ def find_recordings(root: str | Path) -> list[int]:
     return sorted(ids)
 
 
-def _read_bytes(path: Path) -> bytes:
-    if not path.is_file():
-        raise InputError("missing file of the recording's triple", file=str(path))
-    data = path.read_bytes()
+def _check_utf8(data: bytes, path: Path) -> None:
+    """Raise on the first invalid UTF-8 byte; only on the error path, as it costs a full decode."""
     try:
         data.decode("utf-8")
     except UnicodeDecodeError as err:
@@ -104,6 +102,12 @@ def _read_bytes(path: Path) -> bytes:
         raise InputError(
             f"invalid UTF-8 byte 0x{data[err.start]:02x}", file=str(path), row=line - 1
         ) from None
+
+
+def _read_bytes(path: Path) -> bytes:
+    if not path.is_file():
+        raise InputError("missing file of the recording's triple", file=str(path))
+    data = path.read_bytes()
     if not data or data.isspace():
         raise InputError("file is empty", file=str(path))
     return data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte-order mark is not a column name
@@ -127,7 +131,11 @@ def _parse_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     """Parse a highD CSV with its exact schema: every numeric column float64, finite, present."""
     data = _read_bytes(path)
     end = data.find(b"\n")
-    header = data[: len(data) if end < 0 else end].decode("utf-8").strip().split(",")
+    try:
+        header = data[: len(data) if end < 0 else end].decode("utf-8").strip().split(",")
+    except UnicodeDecodeError:
+        _check_utf8(data, path)
+        raise
     header = [h.strip() for h in header]
     missing = [c for c in columns if c not in header]
     if missing:
@@ -166,6 +174,7 @@ def _parse_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
 def _explain_arrow_error(
     err: pa.ArrowInvalid, data: bytes, path: Path, columns: tuple[str, ...]
 ) -> InputError:
+    _check_utf8(data, path)  # Arrow rejects bad bytes too, but cannot say where they are
     message = str(err)
     conversion = re.search(r"CSV conversion error to \w+: invalid value '([^']*)'", message)
     if conversion:
