@@ -1,6 +1,6 @@
 """``make bench``: run every benchmark and write their results to docs/benchmarks.md.
 
-``python -m benchmarks.run prepare rollout`` re-runs only the named sections (by module suffix)
+``python -m benchmarks.run prepare rollout`` re-runs only the named sections (by key)
 and keeps the others' last results, which are stored per section in docs/bench/.
 """
 
@@ -18,19 +18,26 @@ from tailq.runs import atomic_write_text, git_sha
 ROOT = Path(__file__).resolve().parent.parent
 QUICK = os.environ.get("BENCH_QUICK") == "1"  # a scaled-down pass to check that benches run
 
-# (title, module, arguments, markdown output?) — each runs in its own process, one at a time
+# (key, title, module, arguments, markdown output?) — each runs in its own process, in turn
 BENCHES = [
-    ("prepare at highD scale vs a bare pyarrow read", "benchmarks.bench_prepare",
+    ("prepare", "prepare at highD scale vs a bare pyarrow read", "benchmarks.bench_prepare",
      ["--recordings", "2", "--minutes", "2", "--repeats", "1"] if QUICK else
      ["--recordings", "10", "--minutes", "15", "--repeats", "3"], True),
-    ("models: oracle ratios, batched QR, LightGBM peer, throughput", "benchmarks.bench_models",
-     ["--recordings", "1", "--minutes", "2", "--epochs", "2", "--methods", "QR", "DGP"] if QUICK
+    ("models", "models: oracle ratios, AQF alpha sampling, throughput", "benchmarks.bench_models",
+     ["--recordings", "1", "--minutes", "2", "--epochs", "2", "--methods", "QR", "DGP",
+      "--no-sequential", "--no-lightgbm"] if QUICK
      else ["--recordings", "5", "--minutes", "15", "--epochs", "30", "--patience", "4",
            "--methods", "QR", "DGP", "ANF-affine", "ANF-nlsq", "AQF-affine", "AQF-nlsq",
-           "AQF-nlsq uniform", "AQF-nlsq tail", "AQF-nlsq x8"], True),
-    ("evaluate: 1 M rows x 9 levels x 6 models", "benchmarks.bench_evaluate",
-     ["--rows", "100000", "--real-rows", "10000", "--repeats", "1"] if QUICK else [], True),
-    ("rollout engines: highway-env vs batched", "benchmarks.bench_rollout",
+           "AQF-nlsq uniform", "AQF-nlsq tail", "AQF-nlsq x8", "--no-sequential",
+           "--no-lightgbm"], True),
+    ("qr", "QR: batched vs sequential levels, variants, LightGBM peer", "benchmarks.bench_models",
+     ["--recordings", "1", "--minutes", "2", "--epochs", "2", "--methods", "QR"] if QUICK
+     else ["--recordings", "5", "--minutes", "15", "--epochs", "30", "--patience", "4",
+           "--methods", "QR", "QR noncrossing", "QR 2 threads"], True),
+    ("evaluate", "evaluate: 1 M rows x 9 levels x 6 models", "benchmarks.bench_evaluate",
+     ["--rows", "100000", "--real-rows", "10000", "--repeats", "1"] if QUICK else
+     ["--real-rows", "1000000", "--repeats", "1"], True),
+    ("rollout", "rollout engines: highway-env vs batched", "benchmarks.bench_rollout",
      ["--scenarios", "5", "--repeats", "1"] if QUICK else [], False),
 ]
 
@@ -47,9 +54,12 @@ def main(only: list[str]) -> int:
         " The machine is shared and noisy: compare ratios measured side by side in one run,"
         " not absolute times across runs.",
     ]
-    for title, module, args, markdown in BENCHES:
-        stored = SECTIONS / f"{module.rsplit('_', 1)[-1]}.md"
-        if only and module.rsplit("_", 1)[-1] not in only:
+    summary = SECTIONS / "summary.md"  # targets vs measured, written by hand from the sections
+    if summary.is_file():
+        sections += ["", summary.read_text().strip()]
+    for key, title, module, args, markdown in BENCHES:
+        stored = SECTIONS / f"{key}.md"
+        if only and key not in only:
             if stored.is_file():
                 sections += ["", stored.read_text().strip()]
             continue
