@@ -18,8 +18,9 @@ echo "== 2/4 train: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq, QR-nonc
   "($epochs epochs, 2 at a time)"
 printf '%s\n' "model=qr" "model=dgp" "model=anf coupling=affine" "model=anf coupling=nlsq" \
   "model=aqf coupling=affine" "model=aqf coupling=nlsq" "model=qr model.hparams.noncrossing=true" |
-  xargs -P 2 -I{} sh -c "tailq train dataset=$dataset paths.root=$root trainer.epochs=$epochs \
-    progress=false {} | sed -n 's/^output: //p'" > "$root/demo_runs.txt"
+  xargs -P 2 -I{} bash -o pipefail -c "tailq train dataset=$dataset paths.root=$root \
+    trainer.epochs=$epochs progress=false {} | sed -n 's/^output: //p'" > "$root/demo_runs.txt"
+[ "$(wc -l < "$root/demo_runs.txt")" -eq 7 ] || { echo "error: a training run failed" >&2; exit 1; }
 runs=$(paste -sd, "$root/demo_runs.txt")
 
 echo "== 3/4 report: Table I with oracle ratios, calibration and figures"

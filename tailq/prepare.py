@@ -46,7 +46,8 @@ def resolve_source(data: DictConfig, paths: DictConfig) -> tuple[Path, list[int]
             raise TailqError("data=highd needs data.root=DIR (the directory of NN_tracks.csv ...)")
         root = Path(data.root)
         found = find_recordings(root)
-        ids = found if data.get("recordings") is None else [int(r) for r in data.recordings]
+        ids = found if data.get("recordings") is None else sorted({int(r) for r in
+                                                                   data.recordings})
         absent = sorted(set(ids) - set(found))
         if absent:
             raise TailqError(f"{root}: recording(s) {absent} not found (found {found})")

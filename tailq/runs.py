@@ -50,14 +50,21 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
     """Yield a temporary sibling directory that is renamed to ``final`` only on success.
 
     An exception (or an interrupt) removes the temporary directory, so ``final`` is either
-    complete or absent.
+    complete or absent. Meant for content-addressed directories: if another process renamed an
+    identical ``final`` into place first, that one is kept.
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
     try:
         yield tmp
-        os.replace(tmp, final)
+        try:
+            os.replace(tmp, final)
+        except OSError:
+            if not final.is_dir():
+                raise
+            # A concurrent writer of the same content-addressed directory finished first.
+            shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

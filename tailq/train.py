@@ -104,8 +104,10 @@ def _best_model(model: QuantileModel, best: dict) -> QuantileModel:
 
 
 def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_dir: Path,
-        resume_state: dict | None = None, progress: bool = True) -> tuple[QuantileModel, dict]:
-    """Train with early stopping on validation; checkpoints every epoch; returns the best model.
+        resume_state: dict | None = None, progress: bool = True) -> dict:
+    """Train with early stopping on validation, checkpointing every epoch; returns the state.
+
+    The best model is ``run_dir / "model.pt"``, written whenever validation improves.
 
     Independent QR keeps the best state of every level separately and stops when every level
     has gone ``patience`` epochs without improving.
@@ -123,7 +125,8 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
     n_slots = len(model.hparams["levels"]) if _independent_qr(model) else 1
     if resume_state is None:
         state: dict[str, Any] = {"epoch": 0, "history": [], "best_val": [math.inf] * n_slots,
-                                 "bad_epochs": [0] * n_slots, "best": {}}
+                                 "bad_epochs": [0] * n_slots, "best_epoch": [0] * n_slots,
+                                 "best": {}}
     else:
         state = resume_state
         model.load_state_dict(state["model"])
@@ -179,6 +182,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                     continue  # this level has stopped: its best state is frozen
                 if float(val[k]) < state["best_val"][k]:
                     state["best_val"][k], state["bad_epochs"][k] = float(val[k]), 0
+                    state["best_epoch"][k] = epoch
                     improved = True
                     if _independent_qr(model):
                         state["best"].setdefault("level_states", [None] * n_slots)[k] = {
@@ -201,7 +205,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
             _write_history(run_dir, state["history"])
             bar.update(task, completed=epoch, info=f"loss {total / seen:.4f}  val"
                                                    f" {float(val.sum()):.4f}")
-    return _best_model(model, state["best"]), state
+    return state
 
 
 def _write_history(run_dir: Path, history: list[dict]) -> None:
@@ -270,19 +274,20 @@ def run(cfg: DictConfig) -> Path:
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
     train, val = _tensors(prepared, "train"), _tensors(prepared, "val")
-    start = time.perf_counter()
-    best, state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
+    state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
                       progress=bool(cfg.progress))
-    seconds = time.perf_counter() - start + sum(
-        h["seconds"] for h in (resume_state or {}).get("history", []))
+    seconds = sum(h["seconds"] for h in state["history"])  # resumed runs include earlier epochs
+    if not state["best"]:
+        raise TailqError(f"{run_dir}: no epoch was trained (trainer.epochs={cfg.trainer.epochs})")
     best = load_model(run_dir / "model.pt")
     pinball = validation_pinball(best, *val, levels)  # (L, D)
     summary = {
         "name": name, "model": kind, "coupling": hparams.get("transformer"),
         "hparams": hparams, "feature_set": prepared.feature_set, "levels": levels,
         "dataset": str(prepared.path.resolve()), "fingerprint": prepared.fingerprint,
-        "best_epoch": int(min(range(len(state["history"])), key=lambda i: state["history"][i][
-            "val_loss"]) + 1),
+        "best_epoch": max(state["best_epoch"]),  # the epoch of the last improvement kept
+        "best_epoch_per_level": state["best_epoch"] if kind == "qr" and not hparams.get(
+            "noncrossing") else None,
         "epochs_run": state["epoch"], "train_seconds": seconds,
         "val_pinball": {f"{lv:g}": float(pinball[i].mean()) for i, lv in enumerate(levels)},
         "val_pinball_per_dim": {d: {f"{lv:g}": float(pinball[i, j]) for i, lv in enumerate(levels)}

@@ -160,3 +160,32 @@ def test_cli_multirun_over_feature_sets(tmp_path: Path):
                    cwd=tmp_path)
     outputs = [line for line in proc.stdout.splitlines() if line.startswith("output: ")]
     assert len(outputs) == 2 and outputs[0] != outputs[1]
+
+
+def test_too_few_vehicles_for_the_splits_is_a_clear_error():
+    from tailq.data.split import assign_splits
+    from tailq.errors import TailqError
+
+    two = pd.DataFrame({"recording_id": [1, 1], "vehicle_id": [1, 2]})
+    with pytest.raises(TailqError, match="cannot fill"):
+        assign_splits(two, "vehicle", {"train": 0.7, "val": 0.15, "test": 0.15}, 0)
+
+
+def test_oversampling_rejects_weights_below_one(tiny_prepared):
+    from tailq.data.split import oversample_rare
+    from tailq.errors import TailqError
+
+    with pytest.raises(TailqError, match="max_weight"):
+        oversample_rare(tiny_prepared.frame("train"), ["thw"], 5, 0.5, 0)
+
+
+def test_concurrent_writers_of_one_content_directory(tmp_path: Path):
+    from tailq.runs import atomic_dir
+
+    final = tmp_path / "prepared" / "same"
+    with atomic_dir(final) as first:
+        with atomic_dir(final) as second:
+            (second / "a.txt").write_text("second")
+        (first / "a.txt").write_text("first")  # finishes last: the earlier directory stays
+    assert (final / "a.txt").read_text() == "second"
+    assert [p.name for p in final.parent.iterdir()] == ["same"]

@@ -104,3 +104,14 @@ def test_unknown_model_is_a_clear_error(tmp_path: Path):
     proc = run_cli("train", *TINY_DATA, "model=qr", "+model.hparams.widht=3",
                    f"paths.root={tmp_path}", cwd=tmp_path, check=False)
     assert proc.returncode == 2 and "unknown hyperparameters ['widht']" in proc.stderr
+
+
+def test_zero_epochs_is_a_clear_error(tmp_path: Path):
+    with pytest.raises(TailqError, match="no epoch was trained"):
+        _train(tmp_path, "trainer.epochs=0")
+
+
+def test_qr_reports_each_level_best_epoch(tmp_path: Path):
+    summary = json.loads((_train(tmp_path) / "summary.json").read_text())
+    assert len(summary["best_epoch_per_level"]) == 9
+    assert summary["best_epoch"] == max(summary["best_epoch_per_level"])

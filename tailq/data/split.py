@@ -52,6 +52,11 @@ def assign_splits(
         raise TailqError(f"split.by=recording needs >= 3 recordings, found {len(units)}")
     order = np.random.default_rng(seed).permutation(len(units))
     sizes = _shares(len(units), fractions)
+    empty = [name for name, size in zip(SPLITS, sizes, strict=True)
+             if size == 0 and float(fractions[name]) > 0]
+    if empty:
+        raise TailqError(f"split.by={by}: {len(units)} unit(s) cannot fill the {empty} split(s);"
+                         " add recordings or relax the filters")
     label = np.empty(len(units), dtype=object)
     bounds = np.r_[0, np.cumsum(sizes)]
     for k, name in enumerate(SPLITS):
@@ -74,6 +79,9 @@ def oversample_rare(
     """
     if not features:
         raise TailqError("balance.features must name at least one feature")
+    if max_weight < 1:
+        raise TailqError(f"balance.max_weight must be >= 1 (rows are never dropped), got"
+                         f" {max_weight}")
     missing = [f for f in features if f not in train.columns]
     if missing:
         raise TailqError(f"balance.features names unknown feature(s) {missing}")
