@@ -85,7 +85,7 @@ def test_dhw_fitting_neither_warns(edge_copy: Path, tmp_path: Path):
     tracks.loc[tracks.precedingId != 0, "dhw"] *= 1.5
     tracks.to_csv(edge_copy / "01_tracks.csv", index=False)
     proc = run_cli("prepare", "data=highd", f"data.root={edge_copy}", f"paths.root={tmp_path}/o",
-                   "data.stride=1", "data.min_follow_s=0.5", cwd=tmp_path)
+                   "data.stride=1", "data.min_follow_s=0.5", "split.fractions.test=0", cwd=tmp_path)
     assert "warning" in proc.stderr and "neither" in proc.stderr
 
 
