@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from tailq.data.synthetic import generate, oracle_from_manifest
+from tailq.metrics import pinball
 from tailq.models import load_model
 from tailq.train import validation_pinball
 
@@ -43,8 +44,8 @@ def _compose(config: str, overrides: list[str]):
 
 
 def _pinball(values: np.ndarray, q: np.ndarray, alphas: np.ndarray) -> np.ndarray:
-    diff = values[:, None] - q  # (N, L)
-    return np.maximum(alphas * diff, (alphas - 1) * diff).mean(0)
+    """Mean pinball loss per level of 1D actions (N,) and quantiles (N, L)."""
+    return pinball(values[:, None], q[:, :, None].copy(), alphas).mean(0)[:, 0]
 
 
 class Scorer:

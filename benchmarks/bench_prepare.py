@@ -6,8 +6,9 @@ import argparse
 import json
 import tempfile
 from pathlib import Path
+from statistics import median
 
-from benchmarks.common import median, python, timed_subprocess
+from benchmarks.common import python, timed_subprocess
 
 BARE_READ = (
     "import sys, pathlib, pyarrow.csv as c\n"

@@ -1,14 +1,12 @@
-"""Helpers shared by the benchmarks: timing subprocesses with their peak memory, medians."""
+"""Helpers shared by the benchmarks: timing subprocesses with their peak memory."""
 
 from __future__ import annotations
 
 import os
-import statistics
 import subprocess
 import sys
-import time
 
-__all__ = ["timed_subprocess", "median", "now", "python"]
+__all__ = ["timed_subprocess", "python"]
 
 python = sys.executable
 
@@ -31,12 +29,5 @@ def timed_subprocess(args: list[str], env: dict | None = None) -> tuple[float, f
         raise RuntimeError(f"{args} failed:\n{out.stderr[-2000:]}")
     return float(seconds), float(rss_mb)
 
-
-def median(values: list[float]) -> float:
-    return statistics.median(values)
-
-
-def now() -> str:
-    return time.strftime("%Y-%m-%d %H:%M")
 
 
