@@ -11,12 +11,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tailq.config import compose
 from tailq.data.synthetic import generate, oracle_from_manifest
 from tailq.metrics import pinball
 from tailq.models import load_model
+from tailq.models.base import PAPER_LEVELS
 from tailq.train import validation_pinball
 
-LEVELS = [0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999]
+LEVELS = list(PAPER_LEVELS)
 METHODS = {
     "QR": ["model=qr"],
     "QR noncrossing": ["model=qr", "model.hparams.noncrossing=true"],
@@ -32,15 +34,6 @@ METHODS = {
     "AQF-nlsq tail": ["model=aqf", "coupling=nlsq", "model.hparams.alpha_sampling=tail"],
     "AQF-nlsq x8": ["model=aqf", "coupling=nlsq", "model.hparams.n_alpha=8"],
 }
-
-
-def _compose(config: str, overrides: list[str]):
-    from hydra import compose, initialize_config_dir
-
-    from tailq.cli import conf_dir
-
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return compose(config_name=config, overrides=overrides)
 
 
 def _pinball(values: np.ndarray, q: np.ndarray, alphas: np.ndarray) -> np.ndarray:
@@ -70,7 +63,7 @@ class Scorer:
 def _train(tmp: Path, dataset: Path, overrides: list[str], epochs: int, patience: int) -> dict:
     from tailq.train import run
 
-    cfg = _compose("train", [f"dataset={dataset}", f"paths.root={tmp}", "progress=false",
+    cfg = compose("train", [f"dataset={dataset}", f"paths.root={tmp}", "progress=false",
                              f"trainer.epochs={epochs}", f"trainer.patience={patience}",
                              *overrides])
     run_dir = run(cfg)
@@ -109,7 +102,7 @@ def main(recordings: int, minutes: float, epochs: int, patience: int, methods: l
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         generate(tmp / "rec", recordings, minutes * 60, seed=11)
-        prepared = prepare_dataset(_compose("prepare", [
+        prepared = prepare_dataset(compose("prepare", [
             "data=highd", f"data.root={tmp / 'rec'}", f"paths.root={tmp}"]), progress=False)
         scorer = Scorer(prepared)
         n_train = prepared.manifest["rows"]["train"]

@@ -49,8 +49,7 @@ def main() -> None:
     torch.set_num_threads(1)  # tiny matmuls: threads only add contention on a shared CPU
     sc = _scenarios(args.duration, args.scenarios)
     norm = Normalizer([20.0, 1.5, 0.0, 30.0, 30.0], [10.0, 1.0, 0.1, 5.0, 5.0], [0.0], [1.0])
-    qr = build_model("qr", 5, 1, norm, levels=[0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99,
-                                               0.999]).eval()  # paper size: 4x64 per level
+    qr = build_model("qr", 5, 1, norm).eval()  # paper size: 4x64 per level, nine levels
     n_ref = min(args.reference_rollouts, sc.count)
     print(f"{sc.count} scenarios x {sc.steps} steps, batched over all scenarios x levels;"
           f" highway-env over {n_ref} rollouts; medians of {args.repeats}")

@@ -15,26 +15,31 @@ step prepare paths.root="$root"
 dataset=$out
 
 echo "== 2/4 train: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq, QR-noncrossing"\
-  "($epochs epochs, 2 at a time)"
-printf '%s\n' "model=qr" "model=dgp" "model=anf coupling=affine" "model=anf coupling=nlsq" \
-  "model=aqf coupling=affine" "model=aqf coupling=nlsq" "model=qr model.hparams.noncrossing=true" |
-  xargs -P 2 -I{} bash -o pipefail -c "tailq train dataset=$dataset paths.root=$root \
-    trainer.epochs=$epochs progress=false {} | sed -n 's/^output: //p'" > "$root/demo_runs.txt"
-[ "$(wc -l < "$root/demo_runs.txt")" -eq 7 ] || { echo "error: a training run failed" >&2; exit 1; }
-runs=$(paste -sd, "$root/demo_runs.txt")
+  "($epochs epochs; Hydra sweeps through the joblib launcher, 2 jobs at a time)"
+# A failed job fails its sweep (exit 2), and set -e stops the demo there.
+train=(train dataset="$dataset" paths.root="$root" trainer.epochs="$epochs" progress=false)
+parallel=(-m hydra/launcher=local hydra.launcher.n_jobs=2)
+step "${train[@]}" "${parallel[@]}" model=anf,aqf coupling=affine,nlsq
+flows=$out
+step "${train[@]}" "${parallel[@]}" model=qr,dgp
+baselines=$out
+step "${train[@]}" model=qr model.hparams.noncrossing=true
+noncrossing=$out
+runs="$flows,$baselines,$noncrossing"
 
 echo "== 3/4 report: Table I with oracle ratios, calibration and figures"
 step report "runs=[$runs]" paths.root="$root" progress=false
 report=$out
 
 echo "== 4/4 rollout: QR in closed loop at alpha = 0.5, 0.75, 0.95, 0.99 (+ sampled, IDM)"
-qr_run=$(grep -- '-QR-1d-' "$root/demo_runs.txt" | head -n 1)
+qr_run=$(find "$baselines" -maxdepth 1 -type d -name '*-QR-1d-*' | head -n 1)
 step rollout run="'$qr_run'" paths.root="$root" rollout.scenarios=20 progress=false
 rollout=$out
 
 echo
 echo "dataset: $dataset"
-echo "runs:    $(tr '\n' ' ' < "$root/demo_runs.txt")"
+echo "sweeps:  $flows $baselines"
+echo "run:     $noncrossing"
 echo "report:  $report"
 echo "rollout: $rollout"
 echo "output: $report"

@@ -1,5 +1,10 @@
 """tailq: learn the tail quantiles of driver behaviour from highD-format trajectories."""
 
+from importlib.metadata import PackageNotFoundError, version
+
 __all__ = ["__version__"]
 
-__version__ = "0.1.0"
+try:
+    __version__ = version("tailq")  # the one version string: the package metadata's
+except PackageNotFoundError:  # imported from a source tree that was never installed
+    __version__ = "0+unknown"

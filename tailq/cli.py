@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import importlib
 import os
+import shlex
 import sys
-from pathlib import Path
+import traceback
 
 from tailq.errors import TailqError
 
-__all__ = ["SUBCOMMANDS", "conf_dir", "main"]
+__all__ = ["SUBCOMMANDS", "main"]
 
-# name -> one-line help; the task lives in ``tailq.<name>.run`` and its config in conf/<name>.yaml
+# name -> one-line help; the task lives in ``tailq.<name>.run``, its config in conf/<name>.yaml
 SUBCOMMANDS: dict[str, str] = {
     "synth": "write known-truth recordings in the highD format",
     "prepare": "turn highD-format recordings into a versioned state->action dataset",
@@ -20,56 +21,141 @@ SUBCOMMANDS: dict[str, str] = {
     "report": "side-by-side tables and figures of several runs or evaluations",
     "rollout": "closed-loop vehicle-following rollouts of trained models in highway-env",
 }
-
-
-def conf_dir() -> Path:
-    """The directory of the primary configs (``TAILQ_CONF`` overrides the checkout's ``conf/``)."""
-    return Path(os.environ.get("TAILQ_CONF", Path(__file__).resolve().parent.parent / "conf"))
+EXIT_USER, EXIT_INTERRUPT = 2, 130
 
 
 def _usage() -> str:
     width = max(map(len, SUBCOMMANDS))
     lines = [
         "usage: tailq <subcommand> [hydra overrides] [-m|--multirun] [--help]",
+        "       tailq --version | --shell-completion install=bash",
         "",
         "subcommands:",
         *(f"  {name.ljust(width)}  {help_}" for name, help_ in SUBCOMMANDS.items()),
         "",
         "Each subcommand prints `output: <path>` as its last stdout line.",
-        "`tailq <subcommand> --help` shows its configuration and config groups.",
+        "`tailq <subcommand> --help` shows its configuration and config groups;",
+        "`tailq <subcommand> --cfg job` prints every setting with its value.",
     ]
     return "\n".join(lines)
+
+
+def _one_line(err: BaseException) -> str:
+    """A configuration error (Hydra's or OmegaConf's) as one line naming the key and value."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    parts = [str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__]
+    cause = err.__cause__ or err.__context__
+    if isinstance(err, OmegaConfBaseException):
+        cause = err
+        parts = []
+    if isinstance(cause, OmegaConfBaseException):
+        text = str(cause).strip().splitlines()
+        head = text[0] if text else type(cause).__name__
+        key = getattr(cause, "full_key", None)
+        parts.append(head + (f" (key {key})" if key and key not in head else ""))
+    return ": ".join(parts)
+
+
+def _is_config_error(err: BaseException) -> bool:
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    return isinstance(err, HydraException | OmegaConfBaseException)
+
+
+def _complete_subcommand() -> str | None:
+    """Shell completion: answers ``tailq <TAB>`` itself (None), or returns the subcommand
+    whose config Hydra should complete the rest of the line from.
+
+    Hydra completes a program's overrides from ``COMP_LINE``; tailq's first word picks the
+    config, so it is stripped before Hydra sees the line.
+    """
+    line = os.environ.get("COMP_LINE", "")
+    words = line.split()
+    completing_first = len(words) == 1 and line.endswith(" ") or (
+        len(words) == 2 and not line.endswith(" "))
+    if completing_first or len(words) < 2 or words[1] not in SUBCOMMANDS:
+        prefix = words[1] if len(words) == 2 and not line.endswith(" ") else ""
+        print(" ".join(n for n in SUBCOMMANDS if n.startswith(prefix)))
+        return None
+    os.environ["COMP_LINE"] = shlex.join([words[0], *words[2:]]) + (
+        " " if line.endswith(" ") else "")
+    os.environ["COMP_POINT"] = str(len(os.environ["COMP_LINE"]))
+    return words[1]
 
 
 def _task(name: str):
     module = importlib.import_module(f"tailq.{name}")
 
     def task(cfg) -> None:
-        try:
-            path = module.run(cfg)
-        except TailqError as err:
-            print(f"error: {err}", file=sys.stderr)
-            sys.exit(err.exit_code)
-        print(f"output: {path}", flush=True)
+        from tailq import logs, sweep
+
+        with logs.capture() as log:
+            with sweep.job(cfg) as job:
+                job.output = module.run(cfg)
+            if job.output is not None:
+                print(f"output: {job.output}", flush=True)
+                log.keep_in(job.output)
 
     return task
 
 
+def _hydra(name: str, rest: list[str]) -> int:
+    import hydra
+
+    from tailq import config, sweep
+
+    config.register()
+    # Hydra's own error printing is several lines and exit 1: let its errors reach this
+    # function, which prints one line and exits 2.
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    # argv[0] names the program for Hydra's --help and --shell-completion install.
+    sys.argv = ["tailq", *rest]
+    hydra.main(config_path=str(config.CONF_DIR), config_name=name,
+               version_base="1.3")(_task(name))()
+    sweep.raise_pending()
+    return sweep.exit_code()
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``tailq`` console script."""
+    """Entry point of the ``tailq`` console script and of ``python -m tailq``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
+    if argv[0] in ("--version", "-V"):
+        from tailq import __version__
+
+        print(f"tailq {__version__}")
+        return 0
+    if argv[0] in ("-sc", "--shell-completion"):
+        # install/uninstall print a script that registers `tailq`; any config will do
+        name = "train"
+        if any(a.startswith("query=") for a in argv[1:]):
+            name = _complete_subcommand()
+            if name is None:
+                return 0
+        argv = [name, *argv]
     name, rest = argv[0], argv[1:]
     if name not in SUBCOMMANDS:
         print(f"error: unknown subcommand {name!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
-    import hydra
-
-    sys.argv = [f"tailq {name}", *rest]
-    hydra.main(config_path=str(conf_dir()), config_name=name, version_base="1.3")(_task(name))()
-    return 0
+        return EXIT_USER
+    try:
+        return _hydra(name, rest)
+    except TailqError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("error: interrupted; completed outputs are kept, unfinished ones removed",
+              file=sys.stderr)
+        return EXIT_INTERRUPT
+    except Exception as err:
+        if not _is_config_error(err) or os.environ.get("TAILQ_TRACEBACK") == "1":
+            traceback.print_exc()
+            return 1
+        print(f"error: config: {_one_line(err)}", file=sys.stderr)
+        return EXIT_USER
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Figures (matplotlib, Agg): pinball bar charts, calibration and oracle-ratio plots."""
+"""Figures (matplotlib Figure objects, no pyplot): pinball bars, calibration and oracle ratios."""
 
 from __future__ import annotations
 
@@ -7,16 +7,12 @@ import os
 import tempfile
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.ticker import FormatStrFormatter, NullFormatter
 
-matplotlib.use("Agg")  # files only: never needs a display
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.ticker import FormatStrFormatter, NullFormatter  # noqa: E402
-
-from tailq.tables import feature_sets, order_methods  # noqa: E402
+from tailq.runs import umask_mode
+from tailq.tables import feature_sets, order_methods
 
 __all__ = ["save_figure", "bar_chart", "calibration_plot", "ratio_plot", "write_figures"]
 
@@ -24,20 +20,33 @@ __all__ = ["save_figure", "bar_chart", "calibration_plot", "ratio_plot", "write_
 _HATCHES = ("//", "\\\\", "..", "--", "xx", "++", "oo", "**")
 
 
-def save_figure(fig: Figure, path: str | Path) -> Path:
-    """Save ``fig`` as PNG through a temporary file and a rename, then close it."""
+def save_figure(fig: Figure, path: str | Path, *, dpi: int = 150) -> Path:
+    """Save ``fig`` as PNG at ``dpi`` through a temporary sibling and a rename.
+
+    A figure on disk is thus complete or absent. The parent directory is created. ``fig``
+    is a bare :class:`~matplotlib.figure.Figure`, never registered with pyplot, so it needs
+    no closing: it is freed with its last reference.
+
+    >>> import tempfile
+    >>> fig = Figure(figsize=(2, 1))
+    >>> _ = fig.subplots().plot([0, 1], [1, 0])
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     save_figure(fig, Path(d) / "f" / "line.png", dpi=50).read_bytes()[:4]
+    b'\\x89PNG'
+    """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, umask_mode())
     os.close(fd)
     try:
-        fig.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
+        # savefig on a bare Figure draws through its own Agg canvas: no backend is selected
+        fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    finally:
-        plt.close(fig)
     return path
 
 
@@ -68,7 +77,8 @@ def bar_chart(metrics: dict, feature_set: str, path: str | Path) -> Path:
     levels = _levels(methods)
     x = np.arange(len(levels))
     width = 0.8 / max(len(methods), 1)
-    fig, axes = plt.subplots(2, 1, figsize=(max(7.0, 0.9 * len(levels)), 7.0), sharex=True)
+    fig = Figure(figsize=(max(7.0, 0.9 * len(levels)), 7.0))
+    axes = fig.subplots(2, 1, sharex=True)
     for ax, scale in zip(axes, ("linear", "log"), strict=True):
         for k, m in enumerate(methods):
             y = np.array([_get(m["pinball"], lv) for lv in levels])  # (L,) m/s²
@@ -93,8 +103,8 @@ def calibration_plot(metrics: dict, feature_set: str, path: str | Path) -> Path:
     """Empirical vs nominal coverage per action dimension on logit axes (tails readable)."""
     methods, oracle = _methods(metrics, feature_set), _oracle(metrics, feature_set)
     actions = methods[0]["actions"]
-    fig, axes = plt.subplots(1, len(actions), figsize=(5.5 * len(actions), 5.0), squeeze=False,
-                             layout="constrained")
+    fig = Figure(figsize=(5.5 * len(actions), 5.0), layout="constrained")
+    axes = fig.subplots(1, len(actions), squeeze=False)
     # Empirical coverages of exactly 0 or 1 are clipped to this, inside the logit axis.
     eps = 1e-4
     for ax, action in zip(axes[0], actions, strict=True):
@@ -133,7 +143,8 @@ def ratio_plot(metrics: dict, feature_set: str, path: str | Path) -> Path:
     methods = [m for m in _methods(metrics, feature_set) if m.get("oracle_ratio")]
     levels = _levels(methods)
     x = np.arange(len(levels))
-    fig, ax = plt.subplots(figsize=(max(7.0, 0.9 * len(levels)), 4.5))
+    fig = Figure(figsize=(max(7.0, 0.9 * len(levels)), 4.5))
+    ax = fig.subplots()
     ax.axhline(1.0, color="black", linewidth=1.0)
     for k, m in enumerate(methods):
         ratio = m["oracle_ratio"]

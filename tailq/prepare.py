@@ -15,7 +15,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from tailq.data.dataset import SCHEMA_VERSION, Prepared, load_prepared
@@ -24,6 +23,7 @@ from tailq.data.highd import find_recordings, read_recording, read_truth_json, r
 from tailq.data.samples import DhwCheck, SampleFilters, recording_samples
 from tailq.data.split import SPLITS, assign_splits, oversample_rare
 from tailq.errors import TailqError
+from tailq.progress import progress as progress_bar
 from tailq.runs import atomic_dir, atomic_write_json, provenance, sha256_file
 
 __all__ = ["resolve_source", "prepare_dataset", "print_summary", "run"]
@@ -104,14 +104,12 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
 
     workers = max(1, min(int(cfg.get("workers") or 1), len(ids)))
     results: dict[int, tuple] = {}
-    with Progress(TextColumn("prepare {task.description}"), BarColumn(), TextColumn(
-            "{task.completed}/{task.total}"), TimeRemainingColumn(),
-            console=Console(stderr=True), transient=True, disable=not progress) as bar:
-        task = bar.add_task(str(root), total=len(ids))
+    with progress_bar(f"prepare {root}", total=len(ids), enabled=progress,
+                      unit="recordings") as bar:
         if workers == 1:
             for rec_id in ids:
                 results[rec_id] = _recording_task(root, rec_id, feature_set, filters)
-                bar.advance(task)
+                bar.advance()
         else:
             # Arrow parses with threads but the sample extraction is single-threaded numpy:
             # recordings in parallel processes overlap the two.
@@ -121,7 +119,7 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
                            rec_id for rec_id in ids}
                 for future in as_completed(futures):
                     results[futures[future]] = future.result()
-                    bar.advance(task)
+                    bar.advance()
     check, frame_rates = DhwCheck(), set()
     for rec_id in ids:  # in id order, so the result does not depend on completion order
         check.add(results[rec_id][1])

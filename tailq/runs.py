@@ -23,7 +23,21 @@ __all__ = [
     "git_sha",
     "sha256_file",
     "provenance",
+    "umask_mode",
 ]
+
+
+def umask_mode(directory: bool = False) -> int:
+    """The mode ``open``/``mkdir`` would give a new file (0o666) or directory (0o777) under the
+    user's umask; ``tempfile`` makes 0o600 / 0o700, too private for a shared cluster.
+
+    Example:
+        >>> old = os.umask(0o022); mode = umask_mode(); _ = os.umask(old); oct(mode)
+        '0o644'
+    """
+    mask = os.umask(0)
+    os.umask(mask)
+    return (0o777 if directory else 0o666) & ~mask
 
 
 def new_run_dir(root: str | Path, kind: str, tag: str) -> Path:
@@ -56,6 +70,7 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    os.chmod(tmp, umask_mode(directory=True))
     try:
         yield tmp
         try:
@@ -76,6 +91,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, umask_mode())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

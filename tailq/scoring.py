@@ -13,12 +13,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 from omegaconf import DictConfig
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from tailq import metrics as M
 from tailq.data.dataset import Prepared
+from tailq.device import resolve_device
 from tailq.errors import TailqError
+from tailq.models.base import PAPER_LEVELS
+from tailq.progress import progress
 
 __all__ = ["level_key", "Settings", "Method", "score_dataset", "baseline_index"]
 
@@ -30,10 +31,9 @@ def level_key(alpha: float) -> str:
 
 @dataclass
 class Settings:
-    """What to compute, from ``conf/evaluate.yaml``."""
+    """What to compute; the defaults of ``tailq evaluate`` (:mod:`tailq.config`)."""
 
-    levels: list[float] = field(
-        default_factory=lambda: [0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999])
+    levels: list[float] = field(default_factory=lambda: list(PAPER_LEVELS))
     intervals: dict[str, tuple[float, float]] = field(default_factory=lambda: {
         "98%": (0.01, 0.99), "90%": (0.05, 0.95), "50%": (0.25, 0.75)})
     crps_grid: int = 99
@@ -60,7 +60,8 @@ class Settings:
             raise TailqError("bootstrap needs n >= 0 and 0 < ci < 1")
         return cls(
             levels=levels, intervals=intervals, crps_grid=int(cfg.crps_grid),
-            subset=str(cfg.subset), batch_rows=int(cfg.batch_rows), device=str(cfg.device),
+            subset=str(cfg.subset), batch_rows=int(cfg.batch_rows),
+            device=str(resolve_device(cfg.device)),
             bootstrap_n=int(cfg.bootstrap.n), bootstrap_ci=float(cfg.bootstrap.ci),
             bootstrap_seed=int(cfg.bootstrap.seed), bootstrap_method=str(cfg.bootstrap.method),
             baseline=None if cfg.baseline is None else str(cfg.baseline),
@@ -208,11 +209,8 @@ def score_dataset(
         raise TailqError(f"{path}: the {settings.subset} split is empty")
     dtypes = [_model_dtype(m.model) for m in methods]
 
-    with Progress(TextColumn("evaluate {task.description}"), BarColumn(),
-                  TextColumn("{task.completed:,}/{task.total:,} rows"), TimeRemainingColumn(),
-                  console=Console(stderr=True), transient=True,
-                  disable=not settings.progress) as bar, torch.no_grad():
-        task = bar.add_task(prepared.path.name, total=n_rows)
+    with progress(f"evaluate {prepared.path.name}", total=n_rows, unit="rows",
+                  enabled=bool(settings.progress)) as bar, torch.no_grad():
         for frame in prepared.batches(settings.subset, settings.batch_rows,
                                       columns + (["override"] if has_override else [])):
             blocks = _Blocks.of(index(frame["recording_id"].to_numpy(),
@@ -251,7 +249,7 @@ def score_dataset(
                               blocks)
                 if oracle is not None:
                     store.add("pin_clean", pin * clean[:, None, None], blocks)
-            bar.advance(task, len(s))
+            bar.advance(len(s))
 
     v = len(index)
     n = oracle_sums.get("n", v)  # (V,) rows per vehicle

@@ -12,12 +12,14 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+from tailq import logs
 from tailq.data.dataset import Prepared, load_prepared
+from tailq.device import fits_on, resolve_device
 from tailq.errors import TailqError
 from tailq.models import Normalizer, QuantileModel, build_model, load_model, save_model
 from tailq.models.base import pinball_loss
+from tailq.progress import progress
 from tailq.runs import (
     atomic_write_bytes,
     atomic_write_json,
@@ -51,6 +53,17 @@ def _tensors(prepared: Prepared, split: str) -> tuple[torch.Tensor, torch.Tensor
     return torch.tensor(s, dtype=torch.float32), torch.tensor(a, dtype=torch.float32)
 
 
+def _place(splits: list[tuple[torch.Tensor, ...]], device: torch.device) -> list[tuple]:
+    """The splits on ``device`` when they fit there, so batches need no host copies; else in
+    pinned host memory, copied a batch at a time."""
+    n_bytes = sum(t.numel() * t.element_size() for split in splits for t in split)
+    if fits_on(device, n_bytes):
+        return [tuple(t.to(device) for t in split) for split in splits]
+    print(f"note: the splits ({n_bytes / 2**30:.1f} GiB) exceed half the free memory of"
+          f" {device}; batches are copied from host memory", flush=True)
+    return [tuple(t.pin_memory() for t in split) for split in splits]
+
+
 def _independent_qr(model: QuantileModel) -> bool:
     return model.kind == "qr" and not model.hparams.get("noncrossing", False)
 
@@ -58,14 +71,15 @@ def _independent_qr(model: QuantileModel) -> bool:
 @torch.no_grad()
 def _val_loss(model: QuantileModel, s: torch.Tensor, a: torch.Tensor, batch: int) -> torch.Tensor:
     """Validation loss, per level for independent QR (L,), else a scalar (1,)."""
-    rng = torch.get_rng_state()
-    torch.manual_seed(VAL_SEED)
-    total = None
-    for i in range(0, len(s), batch):
-        part = (model.per_level_loss(s[i:i + batch], a[i:i + batch]) if _independent_qr(model)
-                else model.loss(s[i:i + batch], a[i:i + batch]).reshape(1))
-        total = part * len(s[i:i + batch]) + (0 if total is None else total)
-    torch.set_rng_state(rng)
+    device = next(model.parameters()).device
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(VAL_SEED)
+        total = None
+        for i in range(0, len(s), batch):
+            s_b, a_b = s[i:i + batch].to(device), a[i:i + batch].to(device)
+            part = (model.per_level_loss(s_b, a_b) if _independent_qr(model)
+                    else model.loss(s_b, a_b).reshape(1))
+            total = part * len(s_b) + (0 if total is None else total)
     return total / len(s)
 
 
@@ -76,13 +90,15 @@ def validation_pinball(model: QuantileModel, s: torch.Tensor, a: torch.Tensor,
 
     Dimension j > 0 is scored conditionally on the true actions before it, as in the paper.
     """
-    alphas = torch.tensor(levels, dtype=s.dtype)
-    total = torch.zeros(len(levels), a.shape[1], dtype=torch.float64)
+    device = next(model.parameters()).device
+    alphas = torch.tensor(levels, dtype=s.dtype, device=device)
+    total = torch.zeros(len(levels), a.shape[1], dtype=torch.float64, device=device)
     for i in range(0, len(s), batch):
-        q = model.quantiles(s[i:i + batch], alphas, a_cond=a[i:i + batch])  # (N, L, D)
-        loss = pinball_loss(a[i:i + batch, None, :], q, alphas[None, :, None])
+        s_b, a_b = s[i:i + batch].to(device), a[i:i + batch].to(device)
+        q = model.quantiles(s_b, alphas, a_cond=a_b)  # (N, L, D)
+        loss = pinball_loss(a_b[:, None, :], q, alphas[None, :, None])
         total += loss.double().sum(0)
-    return total / len(s)
+    return (total / len(s)).cpu()
 
 
 def _checkpoint(path: Path, state: dict) -> None:
@@ -104,7 +120,7 @@ def _best_model(model: QuantileModel, best: dict) -> QuantileModel:
 
 
 def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_dir: Path,
-        resume_state: dict | None = None, progress: bool = True) -> dict:
+        resume_state: dict | None = None, show_progress: bool = True) -> dict:
     """Train with early stopping on validation, checkpointing every epoch; returns the state.
 
     The best model is ``run_dir / "model.pt"``, written whenever validation improves.
@@ -114,13 +130,13 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
     """
     s_train, a_train = train
     s_val, a_val = val
+    device = next(model.parameters()).device
     optimizer = torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
                                  weight_decay=float(tcfg.weight_decay))
     # Pinball losses are not smooth: a constant step size stalls around the optimum, so the
     # step is halved whenever validation stops improving for lr_patience epochs.
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimizer, factor=float(tcfg.get("lr_factor", 0.5)),
-        patience=int(tcfg.get("lr_patience", 2)))
+        optimizer, factor=float(tcfg.lr_factor), patience=int(tcfg.lr_patience))
     order = torch.Generator().manual_seed(int(tcfg.seed) + 1)
     n_slots = len(model.hparams["levels"]) if _independent_qr(model) else 1
     if resume_state is None:
@@ -142,22 +158,21 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                 [k for k in range(n_slots) if state["bad_epochs"][k] < patience])
 
     freeze_stopped_levels()
-    clip = float(tcfg.get("grad_clip", 10.0))
+    clip = float(tcfg.grad_clip)
 
-    columns = (TextColumn("train epoch {task.completed}/{task.total}"), BarColumn(),
-               TextColumn("{task.fields[info]}"), TimeRemainingColumn())
-    with Progress(*columns, console=Console(stderr=True), transient=True,
-                  disable=not progress) as bar:
-        task = bar.add_task("train", total=epochs, completed=state["epoch"], info="")
+    with progress("train epoch", total=epochs, enabled=show_progress, completed=state["epoch"],
+                  unit="epochs", every_s=0) as bar:
         while state["epoch"] < epochs and min(state["bad_epochs"]) < patience:
             epoch = state["epoch"] + 1
             start = time.perf_counter()
             model.train()
-            perm = torch.randperm(len(s_train), generator=order)
+            # drawn on the host, so the order is the same on every device
+            perm = torch.randperm(len(s_train), generator=order).to(s_train.device)
             total, seen = 0.0, 0
             for b, i in enumerate(range(0, len(perm), batch)):
                 idx = perm[i:i + batch]
-                loss = model.loss(s_train[idx], a_train[idx])
+                loss = model.loss(s_train[idx].to(device, non_blocking=True),
+                                  a_train[idx].to(device, non_blocking=True))
                 if not torch.isfinite(loss):
                     raise TailqError(
                         f"non-finite training loss at epoch {epoch}, batch {b}; training stopped."
@@ -203,8 +218,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                 "scheduler": scheduler.state_dict(),
                 "order_rng": order.get_state(), "torch_rng": torch.get_rng_state()})
             _write_history(run_dir, state["history"])
-            bar.update(task, completed=epoch, info=f"loss {total / seen:.4f}  val"
-                                                   f" {float(val.sum()):.4f}")
+            bar.set(epoch, info=f"loss {total / seen:.4f}  val {float(val.sum()):.4f}")
     return state
 
 
@@ -242,10 +256,11 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
 
 
 def run(cfg: DictConfig) -> Path:
+    device = resolve_device(cfg.device)  # a resumed run may continue on another device
     resume_state = None
-    if cfg.get("resume"):
+    if cfg.resume:
         cfg, run_dir = _resume_config(cfg)
-        resume_state = torch.load(run_dir / "last.pt", weights_only=True)
+        resume_state = torch.load(run_dir / "last.pt", map_location="cpu", weights_only=True)
     torch.set_num_threads(int(cfg.trainer.threads))
     if cfg.dataset:
         prepared = load_prepared(cfg.dataset)
@@ -264,22 +279,23 @@ def run(cfg: DictConfig) -> Path:
                                     prepared.action_names)
     torch.manual_seed(int(cfg.trainer.seed))
     model = build_model(kind, len(prepared.feature_names), len(prepared.action_names), norm,
-                        **hparams)
+                        **hparams).to(device)
     name = display_name(kind, hparams)
     if resume_state is None:
         root, sub = _run_root(cfg)
         run_dir = new_run_dir(root, sub, f"{name}-{prepared.feature_set}")
+        logs.attach(run_dir)  # epochs stream into log.txt as they end
         cfg = copy.deepcopy(cfg)
         OmegaConf.update(cfg, "dataset", str(prepared.path.resolve()))
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
-    train, val = _tensors(prepared, "train"), _tensors(prepared, "val")
+    train, val = _place([_tensors(prepared, "train"), _tensors(prepared, "val")], device)
     state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
-                      progress=bool(cfg.progress))
+                show_progress=bool(cfg.progress))
     seconds = sum(h["seconds"] for h in state["history"])  # resumed runs include earlier epochs
     if not state["best"]:
         raise TailqError(f"{run_dir}: no epoch was trained (trainer.epochs={cfg.trainer.epochs})")
-    best = load_model(run_dir / "model.pt")
+    best = load_model(run_dir / "model.pt", map_location=device)
     pinball = validation_pinball(best, *val, levels)  # (L, D)
     summary = {
         "name": name, "model": kind, "coupling": hparams.get("transformer"),

@@ -47,14 +47,10 @@ TINY_DATA = [f"data.root={TINY}", "data=highd", "data.stride=1", "data.min_follo
 
 
 def compose(config: str, overrides: list[str]):
-    """Compose a primary config from ``conf/`` the way the CLI does, for in-process tasks."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
+    """Compose a primary config the way the CLI does, for in-process tasks."""
+    from tailq.config import compose as tailq_compose
 
-    from tailq.cli import conf_dir
-
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return hydra_compose(config_name=config, overrides=overrides)
+    return tailq_compose(config, overrides)
 
 
 @pytest.fixture

@@ -159,7 +159,9 @@ def test_cli_multirun_over_feature_sets(tmp_path: Path):
     proc = run_cli("prepare", "-m", "features=1d,2d", *TINY_DATA, f"paths.root={tmp_path}",
                    cwd=tmp_path)
     outputs = [line for line in proc.stdout.splitlines() if line.startswith("output: ")]
-    assert len(outputs) == 2 and outputs[0] != outputs[1]
+    assert len(outputs) == 3 and outputs[0] != outputs[1]  # two datasets, then the sweep
+    assert proc.stdout.splitlines()[-1] == outputs[-1]
+    assert Path(outputs[-1].removeprefix("output: ")).parent == tmp_path / "sweeps"
 
 
 def test_too_few_vehicles_for_the_splits_is_a_clear_error():

@@ -95,15 +95,19 @@ def test_cli_sweep_puts_runs_in_one_dir(tmp_path: Path):
                    "trainer.epochs=1", "progress=false", f"paths.root={tmp_path}", cwd=tmp_path)
     outputs = [Path(x.removeprefix("output: ")) for x in proc.stdout.splitlines()
                if x.startswith("output: ")]
-    assert len(outputs) == 4 and len({o.parent for o in outputs}) == 1
+    *runs, sweep_dir = outputs  # each job's run, then the sweep's directory last
+    assert len(runs) == 4 and {o.parent for o in runs} == {sweep_dir}
+    outputs = runs
     names = {json.loads((o / "summary.json").read_text())["name"] for o in outputs}
     assert names == {"ANF-affine", "ANF-nlsq", "AQF-affine", "AQF-nlsq"}
 
 
 def test_unknown_model_is_a_clear_error(tmp_path: Path):
-    proc = run_cli("train", *TINY_DATA, "model=qr", "+model.hparams.widht=3",
+    proc = run_cli("train", *TINY_DATA, "model=qr", "model.hparams.widht=3",
                    f"paths.root={tmp_path}", cwd=tmp_path, check=False)
-    assert proc.returncode == 2 and "unknown hyperparameters ['widht']" in proc.stderr
+    assert proc.returncode == 2, proc.stderr
+    assert "Key 'widht' not in 'QRHparams'" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_zero_epochs_is_a_clear_error(tmp_path: Path):

@@ -20,7 +20,7 @@ DHW_TOLERANCE = 0.05  # m; highD positions carry 2 decimals, so a matching defin
 
 @dataclass(frozen=True)
 class SampleFilters:
-    """Which following rows become samples; see ``conf/data/filters.yaml``."""
+    """Which following rows become samples: the defaults of every ``data`` config option."""
 
     classes: tuple[str, ...] = ("Car", "Truck")
     min_follow_s: float = 2.0  # s

@@ -10,7 +10,9 @@ from torch import Tensor, nn
 
 from tailq.models.normalizer import Normalizer
 
-__all__ = ["QuantileModel", "pinball_loss", "as_alphas"]
+__all__ = ["PAPER_LEVELS", "QuantileModel", "pinball_loss", "as_alphas"]
+
+PAPER_LEVELS = (0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999)  # Tee et al., Table I
 
 
 def pinball_loss(a: Tensor, pred: Tensor, alpha: Tensor | float) -> Tensor:

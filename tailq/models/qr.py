@@ -8,14 +8,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from tailq.models.base import QuantileModel, as_alphas, pinball_loss
+from tailq.models.base import PAPER_LEVELS, QuantileModel, as_alphas, pinball_loss
 from tailq.models.nets import StackedMLP, mlp
 from tailq.models.normalizer import Normalizer
 from tailq.models.registry import register
 
-__all__ = ["QR", "DEFAULT_LEVELS"]
-
-DEFAULT_LEVELS = (0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999)
+__all__ = ["QR"]
 
 
 def _cumulative_levels(raw: Tensor, median: int) -> Tensor:
@@ -67,7 +65,7 @@ class QR(QuantileModel):
         n_features: int,
         n_actions: int,
         norm: Normalizer,
-        levels: Sequence[float] = DEFAULT_LEVELS,
+        levels: Sequence[float] = PAPER_LEVELS,
         hidden: int = 64,
         depth: int = 4,
         noncrossing: bool = False,
@@ -148,8 +146,8 @@ class QR(QuantileModel):
         """
         if levels is not None and self.noncrossing:
             raise ValueError("noncrossing QR shares its network across levels")
-        self._trainable = None if levels is None else torch.as_tensor(list(levels),
-                                                                      dtype=torch.long)
+        self._trainable = None if levels is None else torch.as_tensor(
+            list(levels), dtype=torch.long, device=self.levels.device)
 
     def _level_index(self, alphas: Tensor) -> Tensor:
         match = torch.isclose(alphas[:, None], self.levels[None], rtol=0.0, atol=1e-9)  # (L', L)

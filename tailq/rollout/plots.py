@@ -2,43 +2,28 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
+from tailq.figures import save_figure
 
-__all__ = ["save_figure", "plot_scenario", "plot_summary"]
+__all__ = ["plot_scenario", "plot_summary"]
 
-
-def save_figure(fig: plt.Figure, path: Path) -> Path:
-    """Save to a temporary sibling, then rename: a figure is complete or absent."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+_DPI = 120  # smaller than the report's figures: there is one per scenario
 
 
 def plot_scenario(traj: pd.DataFrame, scenario: int, title: str, path: Path) -> Path:
     """DHW and acceleration vs time of one scenario: each fixed level, the IDM baseline and
     the logged ground truth (black); a cross marks a collision."""
     g = traj[(traj["scenario"] == scenario) & (traj["sample"] == 0)]
-    fig, (ax_d, ax_a) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    fig = Figure(figsize=(7, 6))
+    ax_d, ax_a = fig.subplots(2, 1, sharex=True)
     fixed = g[g["alpha"].notna()]
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     levels = sorted(fixed["alpha"].unique())
     for j, alpha in enumerate(levels):
         _lines(ax_d, ax_a, fixed[fixed["alpha"] == alpha], f"α = {alpha:g}",
@@ -56,7 +41,7 @@ def plot_scenario(traj: pd.DataFrame, scenario: int, title: str, path: Path) -> 
     ax_d.legend(fontsize=8)
     ax_d.grid(alpha=0.3)
     ax_a.grid(alpha=0.3)
-    return save_figure(fig, path)
+    return save_figure(fig, path, dpi=_DPI)
 
 
 def _lines(ax_d, ax_a, g: pd.DataFrame, label: str, **style) -> None:
@@ -71,7 +56,8 @@ def plot_summary(summary: list[dict], title: str, path: Path) -> Path:
     """Collision rate and mean min DHW vs the fixed level, other policies as lines."""
     fixed = sorted((r for r in summary if r["alpha"] is not None), key=lambda r: r["alpha"])
     others = [r for r in summary if r["alpha"] is None]
-    fig, (ax_c, ax_d) = plt.subplots(1, 2, figsize=(9, 3.5))
+    fig = Figure(figsize=(9, 3.5))
+    ax_c, ax_d = fig.subplots(1, 2)
     x = np.array([r["alpha"] for r in fixed])
     for ax, key, label in ((ax_c, "collision_rate", "collision rate"),
                            (ax_d, "min_dhw_mean", "mean min DHW (m)")):
@@ -87,4 +73,4 @@ def plot_summary(summary: list[dict], title: str, path: Path) -> Path:
     ax_c.set_ylim(0.0, max(0.05, ax_c.get_ylim()[1]))  # a rate: never below 0
     ax_c.legend(fontsize=8)
     fig.suptitle(title)
-    return save_figure(fig, path)
+    return save_figure(fig, path, dpi=_DPI)

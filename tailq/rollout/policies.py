@@ -80,9 +80,11 @@ class IDMPolicy:
 
 
 def _tensor(features: np.ndarray, model: torch.nn.Module) -> torch.Tensor:
+    """Features as a tensor of the model's dtype, on the model's device."""
     param = next(model.parameters(), None)
-    return torch.as_tensor(features, dtype=torch.get_default_dtype() if param is None
-                           else param.dtype)
+    if param is None:
+        return torch.as_tensor(features, dtype=torch.get_default_dtype())
+    return torch.as_tensor(features, dtype=param.dtype, device=param.device)
 
 
 class QuantilePolicy:
@@ -101,9 +103,10 @@ class QuantilePolicy:
     def act(self, obs: Observation) -> np.ndarray:
         s = _tensor(obs.features, self.model)
         a_cond = s.new_zeros(len(s), self.model.n_actions) if self.model.n_actions > 1 else None
-        q = self.model.quantiles(s, torch.as_tensor(self.levels, dtype=s.dtype), a_cond)  # (N,L,D)
-        pick = torch.as_tensor(self.level_of_row[obs.rows])
-        return q[torch.arange(len(s)), pick, 0].double().numpy()
+        q = self.model.quantiles(s, torch.as_tensor(self.levels, dtype=s.dtype, device=s.device),
+                                 a_cond)  # (N, L, D)
+        pick = torch.as_tensor(self.level_of_row[obs.rows], device=s.device)
+        return q[torch.arange(len(s), device=s.device), pick, 0].double().cpu().numpy()
 
 
 class SampledPolicy:
@@ -112,9 +115,10 @@ class SampledPolicy:
 
     def __init__(self, model: torch.nn.Module, seed: int, name: str = "model") -> None:
         self.model, self.name = model, name
-        self.generator = torch.Generator().manual_seed(int(seed))
+        device = next(model.parameters()).device
+        self.generator = torch.Generator(device=device).manual_seed(int(seed))
 
     @torch.no_grad()
     def act(self, obs: Observation) -> np.ndarray:
         s = _tensor(obs.features, self.model)
-        return self.model.sample(s, 1, self.generator)[:, 0, 0].double().numpy()
+        return self.model.sample(s, 1, self.generator)[:, 0, 0].double().cpu().numpy()

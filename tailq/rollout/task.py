@@ -11,13 +11,15 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+import torch
 from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from tailq.data.dataset import load_prepared
+from tailq.device import resolve_device
 from tailq.errors import TailqError
+from tailq.progress import progress
 from tailq.rollout.batched import simulate_batched
 from tailq.rollout.highway import simulate_highway
 from tailq.rollout.metrics import final_quantile_metrics, rollout_metrics, summarise
@@ -61,7 +63,8 @@ def _check_levels(model, alphas: list[float]) -> None:
                              f" {model.kind.upper()} run was trained for, {trained}")
 
 
-def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int) -> list[tuple]:
+def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int,
+          device: torch.device) -> list[tuple]:
     """(policy, scenario index, alpha, sample) of every batch of rollouts to simulate."""
     r = cfg.rollout
     if r.policy not in ("model", "idm"):
@@ -72,7 +75,7 @@ def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int) -> list[tuple]:
     if r.policy == "model":
         from tailq.models import load_model
 
-        model = load_model(run_dir / "model.pt")
+        model = load_model(run_dir / "model.pt", map_location=device)
         name = str(summary.get("name") or model.kind.upper())
         alphas = [float(a) for a in r.alphas]
         if r.mode in ("fixed", "both"):
@@ -129,6 +132,7 @@ def _print(summary: list[dict]) -> None:
 def run(cfg: DictConfig) -> Path:
     """Roll out the run ``cfg.run`` on test-split scenarios; returns the new output directory."""
     r = cfg.rollout
+    device = resolve_device(cfg.device)
     if r.engine not in ENGINES:
         raise TailqError(f"unknown rollout.engine {r.engine!r}; use {' or '.join(ENGINES)}")
     if cfg.run in (None, "???"):
@@ -137,18 +141,14 @@ def run(cfg: DictConfig) -> Path:
     summary = _training_run(run_dir)
     prepared = load_prepared(summary["dataset"])
     sc = held_out_scenarios(prepared, float(r.duration), int(r.scenarios), int(r.seed))
-    arms = _arms(cfg, run_dir, summary, sc.count)
+    arms = _arms(cfg, run_dir, summary, sc.count, device)
 
     simulate, results = ENGINES[str(r.engine)], []
-    with Progress(TextColumn("rollout {task.description}"), BarColumn(),
-                  TextColumn("{task.completed:,}/{task.total:,} scenario-steps"),
-                  TimeRemainingColumn(), console=Console(stderr=True), transient=True,
-                  disable=not bool(cfg.progress)) as bar:
-        for policy, scenario, alpha, sample in arms:
-            task = bar.add_task(policy.name, total=len(scenario) * sc.steps)
+    for policy, scenario, alpha, sample in arms:
+        with progress(f"rollout {policy.name}", total=len(scenario) * sc.steps,
+                      unit="scenario-steps", enabled=bool(cfg.progress)) as bar:
             results.append(simulate(sc, policy, scenario, feature_set=prepared.feature_set,
-                                    alpha=alpha, sample=sample,
-                                    on_step=lambda m, t=task: bar.advance(t, m)))
+                                    alpha=alpha, sample=sample, on_step=bar.advance))
     results.append(log_rollouts(sc))
 
     per_rollout = pd.concat([rollout_metrics(ro, sc) for ro in results], ignore_index=True)

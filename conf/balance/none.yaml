@@ -1,2 +1,0 @@
-# No rebalancing: the training split keeps the data's own state frequencies.
-method: none

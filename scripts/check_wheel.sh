@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The installed tool, as a new user gets it: build the wheel, install it into a fresh virtual
+# environment and run synth -> prepare -> train (1 epoch) -> evaluate from a directory outside
+# the checkout, so that nothing can come from the source tree (configs included).
+set -euo pipefail
+repo=$(cd "$(dirname "$0")/.." && pwd)
+python=${PYTHON:-python3}
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+
+echo "== wheel: build it and install it into a fresh virtual environment"
+"$python" -m venv "$work/venv"
+pip="$work/venv/bin/pip"
+"$pip" install --quiet --upgrade pip
+"$pip" install --quiet torch==2.13.0  # the CPU wheel first: an unpinned torch pulls CUDA
+"$pip" wheel --quiet --no-deps --wheel-dir "$work/dist" "$repo"
+wheel=$(ls "$work"/dist/tailq-*.whl)
+echo "built $(basename "$wheel")"
+"$pip" install --quiet "$wheel"
+
+echo "== installed: the pipeline from $work/run"
+mkdir "$work/run"
+cd "$work/run"
+tailq="$work/venv/bin/tailq"
+last() { tail -n 1 | sed -n 's/^output: //p'; }
+version=$("$tailq" --version)
+[ "$version" = "$("$work/venv/bin/python" -m tailq --version)" ] || { echo "version mismatch"; exit 1; }
+echo "$version"
+conf=$("$work/venv/bin/python" -c 'import tailq.config as c; print(c.CONF_DIR)')
+case "$conf" in "$work/venv/"*) ;; *) echo "error: configs from $conf, not the wheel"; exit 1;; esac
+"$tailq" synth out=recordings recordings=1 duration=60 > /dev/null
+data=$("$tailq" prepare data=highd data.root=recordings progress=false | last)
+run=$("$tailq" train dataset="$data" model=qr trainer.epochs=1 progress=false | last)
+eval=$("$tailq" evaluate run="$run" bootstrap.n=10 progress=false | last)
+for f in "$run/model.pt" "$run/summary.json" "$run/log.txt" "$eval/metrics.json"; do
+  [ -s "$f" ] || { echo "error: missing $f"; exit 1; }
+done
+set +e
+"$tailq" synth recordings=abc out=x 2> err.txt
+code=$?
+set -e
+[ "$code" -eq 2 ] && [ "$(wc -l < err.txt)" -eq 1 ] || { echo "error: bad type gave $code:"; cat err.txt; exit 1; }
+echo "wheel check passed: $(basename "$wheel") runs the pipeline from outside the checkout"

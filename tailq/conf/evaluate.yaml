@@ -1,0 +1,5 @@
+# tailq evaluate: score trained runs on a prepared test split (pinball, coverage, oracle ratio, CIs).
+defaults:
+  - schema/evaluate@_here_
+  - paths: default
+  - _self_

@@ -1,0 +1,2 @@
+# The paper's nine levels (0.001 ... 0.999).
+name: paper

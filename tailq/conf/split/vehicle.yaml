@@ -1,0 +1,2 @@
+# Split by vehicle: no (recording, vehicle) appears in two splits.
+by: vehicle

@@ -1,0 +1,112 @@
+"""Run logs: what a subcommand prints also goes to its output directory's ``log.txt``."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO
+
+from tailq.runs import atomic_write_text
+
+__all__ = ["LOG_NAME", "RunLog", "capture", "attach"]
+
+LOG_NAME = "log.txt"
+_active: list[RunLog] = []  # the capture of the running subcommand, if any
+
+
+class RunLog:
+    """The text printed so far; once attached to a directory, streamed into its log file."""
+
+    def __init__(self) -> None:
+        self._buffer = io.StringIO()
+        self._file: IO[str] | None = None
+        self.path: Path | None = None
+
+    def write(self, text: str) -> None:
+        if self._file is not None:
+            self._file.write(text)
+            self._file.flush()
+        else:
+            self._buffer.write(text)
+
+    def attach(self, directory: str | Path) -> Path:
+        """From now on, append to ``directory/log.txt`` live (for long runs: training)."""
+        if self._file is None:
+            self.path = Path(directory) / LOG_NAME
+            self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - kept open
+            self._file.write(self._buffer.getvalue())
+            self._file.flush()
+        return self.path
+
+    def keep_in(self, directory: str | Path) -> Path | None:
+        """Write the whole log into ``directory`` at the end of a run, unless it is attached
+        elsewhere already or the directory holds a log of an earlier run (a reused dataset)."""
+        directory = Path(directory)
+        if self._file is not None or not directory.is_dir() or (directory / LOG_NAME).exists():
+            return self.path
+        self.path = atomic_write_text(directory / LOG_NAME, self._buffer.getvalue())
+        return self.path
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+class _Tee(io.TextIOBase):
+    """A text stream that writes to the terminal (or pipe) and to a :class:`RunLog`."""
+
+    def __init__(self, stream: IO[str], log: RunLog) -> None:
+        self.unlogged = stream  # live progress bars draw here: control codes stay out of logs
+        self._log = log
+
+    def write(self, text: str) -> int:
+        self.unlogged.write(text)
+        self._log.write(text)
+        return len(text)
+
+    def flush(self) -> None:
+        self.unlogged.flush()
+
+    def isatty(self) -> bool:
+        return self.unlogged.isatty()
+
+    def fileno(self) -> int:
+        return self.unlogged.fileno()
+
+    @property
+    def encoding(self) -> str:
+        return getattr(self.unlogged, "encoding", "utf-8")
+
+
+@contextlib.contextmanager
+def capture() -> Iterator[RunLog]:
+    """Tee ``sys.stdout`` and ``sys.stderr`` into a new :class:`RunLog` for this block.
+
+    Example:
+        >>> import tempfile
+        >>> with capture() as log:
+        ...     print("hello")
+        ...     path = log.keep_in(tempfile.mkdtemp())
+        hello
+        >>> path.read_text()
+        'hello\\n'
+    """
+    log = RunLog()
+    saved = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = _Tee(sys.stdout, log), _Tee(sys.stderr, log)
+    _active.append(log)
+    try:
+        yield log
+    finally:
+        _active.remove(log)
+        sys.stdout, sys.stderr = saved
+        log.close()
+
+
+def attach(directory: str | Path) -> Path | None:
+    """Stream the running subcommand's log into ``directory`` (nothing outside the CLI)."""
+    return _active[-1].attach(directory) if _active else None
