@@ -144,6 +144,12 @@ def test_off_a_terminal_progress_is_plain_lines_and_the_run_keeps_a_log(tmp_path
     log = (run / "log.txt").read_text()
     assert "train epoch: 2/2 epochs" in log and f"output: {run}" in log
     assert "DGP on 1d: best epoch" in log
+    proc = run_cli("evaluate", f"run={run}", "bootstrap.n=5", "figures=false", "progress=true",
+                   f"paths.root={tmp_path}", cwd=tmp_path)
+    evaluation = last_output(proc)
+    assert any(line.startswith("evaluate ") for line in proc.stderr.splitlines()), proc.stderr
+    log = (evaluation / "log.txt").read_text()
+    assert log.endswith(f"output: {evaluation}\n") and "evaluate " in log
 
 
 def _sweep_outcome(proc: subprocess.CompletedProcess) -> dict:
@@ -227,3 +233,15 @@ def test_schemas_reject_unknown_keys_and_wrong_types_in_process():
     for override in ("trainer.lrr=0.1", "model.hparams.depth=deep", "split.seed=[1]"):
         with pytest.raises(ConfigCompositionException):
             compose("train", [override])
+
+
+def test_a_user_config_dir_adds_presets_that_are_typed_too(tmp_path: Path):
+    (tmp_path / "mine" / "model").mkdir(parents=True)
+    (tmp_path / "mine" / "model" / "small.yaml").write_text(
+        "defaults:\n  - qr\n  - _self_\nhparams:\n  hidden: 8\n")
+    proc = run_cli("train", "--config-dir", str(tmp_path / "mine"), "model=small", "--cfg",
+                   "job", "-p", "model.hparams.hidden", cwd=tmp_path)
+    assert proc.stdout.strip() == "8"
+    proc = run_cli("train", "--config-dir", str(tmp_path / "mine"), "model=small",
+                   "model.hparams.hidden=wide", cwd=tmp_path, check=False)
+    _one_line_error(proc, "model.hparams.hidden=wide")
