@@ -60,12 +60,13 @@ class Scorer:
         return validation_pinball(model, self.s, self.a, LEVELS).numpy()[:, 0]
 
 
-def _train(tmp: Path, dataset: Path, overrides: list[str], epochs: int, patience: int) -> dict:
+def _train(tmp: Path, dataset: Path, overrides: list[str], epochs: int, patience: int,
+           device: str = "cpu") -> dict:
     from tailq.train import run
 
     cfg = compose("train", [f"dataset={dataset}", f"paths.root={tmp}", "progress=false",
                              f"trainer.epochs={epochs}", f"trainer.patience={patience}",
-                             *overrides])
+                             f"device={device}", *overrides])
     run_dir = run(cfg)
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["run_dir"] = run_dir
@@ -95,7 +96,7 @@ def _row(name: str, values: np.ndarray, fmt: str = "{:.4f}") -> str:
 
 
 def main(recordings: int, minutes: float, epochs: int, patience: int, methods: list[str],
-         sequential: bool, lightgbm: bool) -> str:
+         sequential: bool, lightgbm: bool, device: str = "cpu") -> str:
     from tailq.prepare import prepare_dataset
 
     torch.set_num_threads(1)
@@ -110,12 +111,12 @@ def main(recordings: int, minutes: float, epochs: int, patience: int, methods: l
         rule = "|" + " --- |" * (len(LEVELS) + 1)
         losses, summaries = {"oracle": scorer.oracle}, {}
         for name in methods:
-            summaries[name] = _train(tmp, prepared.path, METHODS[name], epochs, patience)
+            summaries[name] = _train(tmp, prepared.path, METHODS[name], epochs, patience, device)
             losses[name] = scorer.model(load_model(summaries[name]["run_dir"] / "model.pt"))
         lines = [
             f"Known-truth set: {recordings} recordings x {minutes:g} min, {n_train:,} training"
             f" rows, {len(scorer.actions):,} test rows (override rows excluded). Up to {epochs}"
-            f" epochs, patience {patience}, batch 1024, 1 torch thread.", "",
+            f" epochs, patience {patience}, batch 1024, 1 torch thread, device {device}.", "",
             "Test pinball loss (m/s^2):", "", header, rule,
             *(_row(k, v) for k, v in losses.items()), "",
             "Ratio to the oracle (1 = the best possible):", "", header, rule,
@@ -164,6 +165,7 @@ if __name__ == "__main__":
     parser.add_argument("--methods", nargs="*", default=list(METHODS))
     parser.add_argument("--no-sequential", action="store_true")
     parser.add_argument("--no-lightgbm", action="store_true")
+    parser.add_argument("--device", default="cpu", help="auto | cpu | cuda | cuda:N | mps")
     args = parser.parse_args()
     print(main(args.recordings, args.minutes, args.epochs, args.patience, args.methods,
-               not args.no_sequential, not args.no_lightgbm))
+               not args.no_sequential, not args.no_lightgbm, args.device))
