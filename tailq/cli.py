@@ -54,7 +54,31 @@ def _one_line(err: BaseException) -> str:
         head = text[0] if text else type(cause).__name__
         key = getattr(cause, "full_key", None)
         parts.append(head + (f" (key {key})" if key and key not in head else ""))
+    if parts and parts[0].startswith("Ambiguous value"):
+        parts.append("quote a value holding a comma (key='a,b'), or write a list as key=[a,b],"
+                     " or sweep over it with -m")
     return ": ".join(parts)
+
+
+def _os_error(err: OSError) -> str:
+    """A failed file operation (permissions, a full disk, a missing directory) as one line."""
+    import errno
+
+    where = err.filename or "a file"
+    if err.filename2:
+        where = f"{err.filename} -> {err.filename2}"
+    hint = {
+        errno.ENOSPC: "the disk is full; free space or choose another paths.root",
+        errno.EDQUOT: "the disk quota is exhausted; free space or choose another paths.root",
+        errno.EFBIG: "the file size limit was reached (ulimit -f)",
+        errno.EACCES: "permission denied; choose a path you may write (e.g. paths.root=...)",
+        errno.EPERM: "operation not permitted",
+        errno.EROFS: "the file system is read-only; choose another paths.root",
+        errno.ENOTDIR: "a path component is a file, not a directory",
+        errno.EISDIR: "a directory was given where a file is needed",
+        errno.ENOENT: "no such file or directory",
+    }.get(err.errno, err.strerror or str(err))
+    return f"{where}: {hint}"
 
 
 def _is_config_error(err: BaseException) -> bool:
@@ -89,10 +113,11 @@ def _task(name: str):
     module = importlib.import_module(f"tailq.{name}")
 
     def task(cfg) -> None:
-        from tailq import logs, sweep
+        from tailq import logs, sweep, validate
 
         with logs.capture() as log:
             with sweep.job(cfg) as job:
+                validate.check(cfg)  # the one place config values are range-checked
                 job.output = module.run(cfg)
             if job.output is not None:
                 print(f"output: {job.output}", flush=True)
@@ -146,6 +171,11 @@ def main(argv: list[str] | None = None) -> int:
     except TailqError as err:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
+    except OSError as err:
+        if os.environ.get("TAILQ_TRACEBACK") == "1":
+            raise
+        print(f"error: {_os_error(err)}", file=sys.stderr)
+        return EXIT_USER
     except KeyboardInterrupt:
         print("error: interrupted; completed outputs are kept, unfinished ones removed",
               file=sys.stderr)

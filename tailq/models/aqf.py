@@ -11,6 +11,7 @@ from tailq.models.base import pinball_loss
 from tailq.models.flow import FlowModel
 from tailq.models.normalizer import Normalizer
 from tailq.models.registry import register
+from tailq.validate import at_least, between, one_of
 
 __all__ = ["AQF", "ALPHA_SAMPLING", "sample_alphas"]
 
@@ -111,6 +112,10 @@ class AQF(FlowModel):
     """
 
     kind = "aqf"
+    hparam_rules = FlowModel.hparam_rules | {
+        "n_alpha": at_least(1), "alpha_sampling": one_of(*ALPHA_SAMPLING),
+        "tail_mix": between(0, 1, open_lo=True),
+        "tail_eps": between(0, 0.5, open_lo=True, open_hi=True)}
 
     def __init__(
         self,

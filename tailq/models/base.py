@@ -63,6 +63,8 @@ class QuantileModel(nn.Module):
     """
 
     kind: ClassVar[str]
+    # range rules of the constructor's hyperparameters (tailq.validate), checked at the CLI
+    hparam_rules: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, n_features: int, n_actions: int, norm: Normalizer) -> None:
         super().__init__()

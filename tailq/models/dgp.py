@@ -12,6 +12,7 @@ from tailq.models.base import QuantileModel, as_alphas
 from tailq.models.nets import mlp
 from tailq.models.normalizer import Normalizer
 from tailq.models.registry import register
+from tailq.validate import at_least
 
 __all__ = ["DGP"]
 
@@ -39,6 +40,7 @@ class DGP(QuantileModel):
     """
 
     kind = "dgp"
+    hparam_rules = {"hidden": at_least(1), "depth": at_least(1)}
 
     def __init__(
         self, n_features: int, n_actions: int, norm: Normalizer, hidden: int = 64, depth: int = 4,

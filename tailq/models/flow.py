@@ -13,6 +13,7 @@ from tailq.models.made import MADE
 from tailq.models.nets import mlp
 from tailq.models.normalizer import Normalizer
 from tailq.models.transforms import TRANSFORMERS
+from tailq.validate import at_least, one_of
 
 __all__ = ["AutoregressiveFlow", "FlowModel"]
 
@@ -130,6 +131,10 @@ class FlowModel(QuantileModel):
     increasing in :math:`z_j` and :math:`z_j \sim \mathcal N(0, 1)` independently of
     :math:`z_{<j}` (equivalently, :math:`\alpha \sim U(0, 1)` mapped by :math:`\Phi^{-1}`).
     """
+
+    hparam_rules = {"transformer": one_of(*TRANSFORMERS), "n_transforms": at_least(1),
+                    "hidden": at_least(1), "depth": at_least(1), "context": at_least(1),
+                    "made_hidden": at_least(1), "made_depth": at_least(1)}
 
     def __init__(
         self,

@@ -12,6 +12,7 @@ from tailq.models.base import PAPER_LEVELS, QuantileModel, as_alphas, pinball_lo
 from tailq.models.nets import StackedMLP, mlp
 from tailq.models.normalizer import Normalizer
 from tailq.models.registry import register
+from tailq.validate import at_least
 
 __all__ = ["QR"]
 
@@ -58,6 +59,7 @@ class QR(QuantileModel):
     """
 
     kind = "qr"
+    hparam_rules = {"hidden": at_least(1), "depth": at_least(1)}
     levels: Tensor
 
     def __init__(
