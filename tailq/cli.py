@@ -8,7 +8,7 @@ import shlex
 import sys
 import traceback
 
-from tailq.errors import TailqError
+from tailq.errors import TailqError, user_message
 
 __all__ = ["SUBCOMMANDS", "main"]
 
@@ -38,54 +38,6 @@ def _usage() -> str:
         "`tailq <subcommand> --cfg job` prints every setting with its value.",
     ]
     return "\n".join(lines)
-
-
-def _one_line(err: BaseException) -> str:
-    """A configuration error (Hydra's or OmegaConf's) as one line naming the key and value."""
-    from omegaconf.errors import OmegaConfBaseException
-
-    parts = [str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__]
-    cause = err.__cause__ or err.__context__
-    if isinstance(err, OmegaConfBaseException):
-        cause = err
-        parts = []
-    if isinstance(cause, OmegaConfBaseException):
-        text = str(cause).strip().splitlines()
-        head = text[0] if text else type(cause).__name__
-        key = getattr(cause, "full_key", None)
-        parts.append(head + (f" (key {key})" if key and key not in head else ""))
-    if parts and parts[0].startswith("Ambiguous value"):
-        parts.append("quote a value holding a comma (key='a,b'), or write a list as key=[a,b],"
-                     " or sweep over it with -m")
-    return ": ".join(parts)
-
-
-def _os_error(err: OSError) -> str:
-    """A failed file operation (permissions, a full disk, a missing directory) as one line."""
-    import errno
-
-    where = err.filename or "a file"
-    if err.filename2:
-        where = f"{err.filename} -> {err.filename2}"
-    hint = {
-        errno.ENOSPC: "the disk is full; free space or choose another paths.root",
-        errno.EDQUOT: "the disk quota is exhausted; free space or choose another paths.root",
-        errno.EFBIG: "the file size limit was reached (ulimit -f)",
-        errno.EACCES: "permission denied; choose a path you may write (e.g. paths.root=...)",
-        errno.EPERM: "operation not permitted",
-        errno.EROFS: "the file system is read-only; choose another paths.root",
-        errno.ENOTDIR: "a path component is a file, not a directory",
-        errno.EISDIR: "a directory was given where a file is needed",
-        errno.ENOENT: "no such file or directory",
-    }.get(err.errno, err.strerror or str(err))
-    return f"{where}: {hint}"
-
-
-def _is_config_error(err: BaseException) -> bool:
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    return isinstance(err, HydraException | OmegaConfBaseException)
 
 
 def _complete_subcommand() -> str | None:
@@ -168,24 +120,17 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USER
     try:
         return _hydra(name, rest)
-    except TailqError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
-    except OSError as err:
-        if os.environ.get("TAILQ_TRACEBACK") == "1":
-            raise
-        print(f"error: {_os_error(err)}", file=sys.stderr)
-        return EXIT_USER
     except KeyboardInterrupt:
         print("error: interrupted; completed outputs are kept, unfinished ones removed",
               file=sys.stderr)
         return EXIT_INTERRUPT
     except Exception as err:
-        if not _is_config_error(err) or os.environ.get("TAILQ_TRACEBACK") == "1":
-            traceback.print_exc()
+        message = user_message(err)
+        if message is None or os.environ.get("TAILQ_TRACEBACK") == "1":
+            traceback.print_exc()  # a bug in tailq: the traceback is the bug report
             return 1
-        print(f"error: config: {_one_line(err)}", file=sys.stderr)
-        return EXIT_USER
+        print(f"error: {message}", file=sys.stderr)
+        return err.exit_code if isinstance(err, TailqError) else EXIT_USER
 
 
 if __name__ == "__main__":

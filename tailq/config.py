@@ -69,7 +69,7 @@ class FiltersConfig:
     @staticmethod
     def cross_check(node: DictConfig) -> list[tuple[str, str]]:
         if node.thw_max <= node.thw_min:
-            return [("thw_max", f"must be above thw_min={node.thw_min}")]
+            return [("thw_max", f"must be above {{prefix}}thw_min={node.thw_min}")]
         return []
 
 
@@ -213,6 +213,8 @@ class PrepareConfig:
     split: SplitConfig = field(default_factory=SplitConfig)
     balance: Any = MISSING
     progress: bool = True  # a live bar on a terminal, plain lines otherwise
+    # a reused dataset is checked against its manifest: quick (sizes, footers) | full (hashes)
+    verify: str = field(default="quick", metadata=rule(one_of("quick", "full")))
     # recordings read in parallel processes; 1 = in this process
     workers: int = field(default=2, metadata=rule(at_least(1)))
 

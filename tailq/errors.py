@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
-__all__ = ["TailqError", "InputError"]
+import errno
+
+__all__ = ["TailqError", "InputError", "Interrupted", "describe_os_error", "user_message"]
 
 
 class TailqError(Exception):
     """An error caused by the user's input or configuration, not by a bug in tailq."""
 
     exit_code = 2
+
+
+class Interrupted(TailqError):
+    """Ctrl-C (or SIGTERM) with a message saying what was kept and how to continue."""
+
+    exit_code = 130
 
 
 class InputError(TailqError):
@@ -33,3 +41,70 @@ class InputError(TailqError):
             head = where[0] + (": " + ", ".join(where[1:]) if len(where) > 1 else "") + ": "
         super().__init__(head + message)
         self.file, self.column, self.row = file, column, row
+
+
+def describe_os_error(err: OSError) -> str:
+    """A failed file operation (permissions, a full disk, a missing directory) as one line.
+
+    Example:
+        >>> describe_os_error(FileNotFoundError(2, "No such file", "runs/x"))
+        'runs/x: no such file or directory'
+    """
+    where = err.filename or "a file"
+    if err.filename2:
+        where = f"{err.filename} -> {err.filename2}"
+    hint = {
+        errno.ENOSPC: "the disk is full; free space or choose another paths.root",
+        errno.EDQUOT: "the disk quota is exhausted; free space or choose another paths.root",
+        errno.EFBIG: "the file size limit was reached (ulimit -f)",
+        errno.EACCES: "permission denied; choose a path you may write (e.g. paths.root=...)",
+        errno.EPERM: "operation not permitted",
+        errno.EROFS: "the file system is read-only; choose another paths.root",
+        errno.ENOTDIR: "a path component is a file, not a directory",
+        errno.EISDIR: "a directory was given where a file is needed",
+        errno.ENOENT: "no such file or directory",
+    }.get(err.errno, err.strerror or str(err))
+    return f"{where}: {hint}"
+
+
+def _one_line(err: BaseException) -> str:
+    """A configuration error (Hydra's or OmegaConf's) as one line naming the key and value."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    parts = [str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__]
+    cause = err.__cause__ or err.__context__
+    if isinstance(err, OmegaConfBaseException):
+        cause = err
+        parts = []
+    if isinstance(cause, OmegaConfBaseException):
+        text = str(cause).strip().splitlines()
+        head = text[0] if text else type(cause).__name__
+        key = getattr(cause, "full_key", None)
+        parts.append(head + (f" (key {key})" if key and key not in head else ""))
+    if parts and parts[0].startswith("Ambiguous value"):
+        parts.append("quote a value holding a comma (key='a,b'), or write a list as key=[a,b],"
+                     " or sweep over it with -m")
+    return ": ".join(parts)
+
+
+def _is_config_error(err: BaseException) -> bool:
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    return isinstance(err, HydraException | OmegaConfBaseException)
+
+
+def user_message(err: BaseException) -> str | None:
+    """The one line that explains a user-caused failure, or None for a bug in tailq.
+
+    Example:
+        >>> user_message(TailqError("run x: missing")), user_message(ZeroDivisionError())
+        ('run x: missing', None)
+    """
+    if isinstance(err, TailqError):
+        return str(err)
+    if _is_config_error(err):  # before OSError: Hydra's missing config is an IOError too
+        return f"config: {_one_line(err)}"
+    if isinstance(err, OSError):
+        return describe_os_error(err)
+    return None

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -13,7 +12,7 @@ from rich.console import Console
 
 from tailq.data.dataset import Prepared, load_prepared
 from tailq.errors import TailqError
-from tailq.runs import atomic_write_json, new_run_dir, provenance
+from tailq.runs import atomic_write_json, new_run_dir, provenance, read_json
 from tailq.scoring import Method, Settings, baseline_index, score_dataset
 
 __all__ = [
@@ -23,6 +22,7 @@ __all__ = [
     "dataset_oracle",
     "evaluate_methods",
     "write_outputs",
+    "run_entries",
     "run",
 ]
 
@@ -62,10 +62,7 @@ def load_methods(runs: Sequence[Path], device: str = "cpu") -> list[Method]:
 
     methods = []
     for run in runs:
-        try:
-            summary = json.loads((run / "summary.json").read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise TailqError(f"{run / 'summary.json'}: unreadable ({err})") from None
+        summary = read_json(run / "summary.json", "training summary")
         model = load_model(run / "model.pt", map_location=device).eval()
         name = str(summary.get("name") or summary.get("model") or run.name)
         methods.append(Method(name=name, model=model, run=run, summary=summary))
@@ -174,17 +171,27 @@ def write_outputs(metrics: dict, out: Path, figures: bool = True,
     return out
 
 
-def _entries(value: Any) -> list[str]:
-    if value is None or value == "???":
-        raise TailqError("evaluate needs run=<run dir>, run=[a,b] or run=<sweep dir>")
+def run_entries(value: Any, usage: str) -> list[str]:
+    """The directories a ``run=``/``runs=`` value names: one path or a non-empty list.
+
+    Example:
+        >>> run_entries("a", "usage"), run_entries(["a", "b"], "usage")
+        (['a'], ['a', 'b'])
+    """
     if isinstance(value, ListConfig | list | tuple):
-        return [str(v) for v in value]
-    return [str(value)]
+        entries = [str(v) for v in value]
+    else:
+        entries = [] if value is None or value == "???" else [str(value)]
+    if not entries:
+        raise TailqError(usage)
+    return entries
 
 
 def run(cfg: DictConfig) -> Path:
     settings = Settings.from_config(cfg)
-    methods = load_methods(find_runs(_entries(OmegaConf.select(cfg, "run"))), settings.device)
+    entries = run_entries(OmegaConf.select(cfg, "run"),
+                          "evaluate needs run=<run dir>, run=[a,b] or run=<sweep dir>")
+    methods = load_methods(find_runs(entries), settings.device)
     metrics = evaluate_methods(methods, settings, cfg.get("dataset"))
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     out = new_run_dir(cfg.paths.root, "evaluate", str(cfg.tag))

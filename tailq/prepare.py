@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing
+import os
+import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -17,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.table import Table
 
-from tailq.data.dataset import SCHEMA_VERSION, Prepared, load_prepared
+from tailq.data.dataset import SCHEMA_VERSION, Prepared, file_digest, load_prepared
 from tailq.data.features import ACTION_SETS, ACTION_UNITS, FEATURE_SETS, FEATURE_UNITS
 from tailq.data.highd import find_recordings, read_recording, read_truth_json, recording_files
 from tailq.data.samples import DhwCheck, SampleFilters, recording_samples
@@ -55,6 +58,23 @@ def resolve_source(data: DictConfig, paths: DictConfig) -> tuple[Path, list[int]
     raise TailqError(f"unknown data.kind {data.kind!r}; use data=highd or data=synthetic")
 
 
+def _discard(directory: Path) -> None:
+    """Move a corrupt dataset aside (one rename, so no reader sees it half-removed), then
+    delete it."""
+    aside = directory.with_name(f".{directory.name}.corrupt-{os.getpid()}")
+    try:
+        os.replace(directory, aside)
+    except FileNotFoundError:  # a concurrent prepare removed it first
+        return
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _write_split(frame: pd.DataFrame, path: Path) -> None:
+    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), path, compression="zstd")
+    with open(path, "rb") as f:  # on disk before the manifest that vouches for it
+        os.fsync(f.fileno())
+
+
 def _fingerprint(files: list[dict], settings: dict) -> str:
     blob = json.dumps({"schema": SCHEMA_VERSION, "files": files, "settings": settings},
                       sort_keys=True)
@@ -62,8 +82,37 @@ def _fingerprint(files: list[dict], settings: dict) -> str:
 
 
 def _norm(frame: pd.DataFrame, names: list[str]) -> dict:
-    return {n: {"mean": float(frame[n].mean()), "std": float(max(frame[n].std(ddof=0), 1e-6))}
-            for n in names}
+    """Train-split mean and std per column; the Normalizer treats a tiny std as constant."""
+    stats = {n: {"mean": float(frame[n].mean()), "std": float(frame[n].std(ddof=0))}
+             for n in names}
+    for name, s in stats.items():
+        if not (np.isfinite(s["mean"]) and np.isfinite(s["std"])):
+            raise TailqError(f"column {name}: the training split's mean or std is not finite"
+                             f" ({s}); the recordings hold implausible values")
+    return stats
+
+
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when the prepare process dies, however it dies
+    (SIGKILL included), instead of living on as an orphan holding the caller's terminal."""
+    import signal
+    import threading
+    import time
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the prctl took effect
+        os._exit(1)
+
+    def watch() -> None:  # for platforms without PR_SET_PDEATHSIG
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _recording_task(root: Path, rec_id: int, feature_set: str,
@@ -100,7 +149,11 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
     fingerprint = _fingerprint(sources, settings)
     final = Path(cfg.paths.prepared) / f"{feature_set}-{fingerprint[:16]}"
     if (final / "manifest.json").is_file():
-        return load_prepared(final)
+        try:
+            return load_prepared(final, verify=str(cfg.verify))
+        except TailqError as err:
+            print(f"warning: {err}; rebuilding it", file=sys.stderr)
+            _discard(final)
 
     workers = max(1, min(int(cfg.get("workers") or 1), len(ids)))
     results: dict[int, tuple] = {}
@@ -114,7 +167,8 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
             # Arrow parses with threads but the sample extraction is single-threaded numpy:
             # recordings in parallel processes overlap the two.
             context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            with ProcessPoolExecutor(workers, mp_context=context, initializer=_die_with_parent,
+                                     initargs=(os.getpid(),)) as pool:
                 futures = {pool.submit(_recording_task, root, rec_id, feature_set, filters):
                            rec_id for rec_id in ids}
                 for future in as_completed(futures):
@@ -179,8 +233,9 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
     }
     with atomic_dir(final) as tmp:
         for name, frame in splits.items():
-            pq.write_table(pa.Table.from_pandas(frame, preserve_index=False),
-                           tmp / f"{name}.parquet", compression="zstd")
+            _write_split(frame, tmp / f"{name}.parquet")
+        manifest["outputs"] = {f"{name}.parquet": file_digest(tmp / f"{name}.parquet")
+                               for name in splits}
         atomic_write_json(tmp / "manifest.json", manifest)
     return load_prepared(final)
 

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any
 
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from tailq.errors import TailqError
-from tailq.evaluate import SCHEMA_VERSION, evaluate_methods, find_runs, load_methods, write_outputs
-from tailq.runs import new_run_dir, provenance
+from tailq.evaluate import (
+    SCHEMA_VERSION,
+    evaluate_methods,
+    find_runs,
+    load_methods,
+    run_entries,
+    write_outputs,
+)
+from tailq.runs import new_run_dir, provenance, read_json
 from tailq.scoring import Settings
 
 __all__ = ["read_metrics", "merge_metrics", "collect", "run"]
@@ -19,10 +24,7 @@ __all__ = ["read_metrics", "merge_metrics", "collect", "run"]
 def read_metrics(eval_dir: str | Path) -> dict:
     """An evaluation's metrics.json, checked against the schema version."""
     path = Path(eval_dir) / "metrics.json"
-    try:
-        metrics = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise TailqError(f"{path}: unreadable metrics ({err})") from None
+    metrics = read_json(path, "evaluation metrics file")
     if metrics.get("schema_version") != SCHEMA_VERSION:
         raise TailqError(f"{path}: schema_version {metrics.get('schema_version')} is not"
                          f" {SCHEMA_VERSION}; evaluate the runs again")
@@ -77,15 +79,11 @@ def collect(entries: list[str], settings: Settings, dataset: str | None = None) 
                                                for p in parts]}
 
 
-def _entries(value: Any) -> list[str]:
-    if value is None or value == "???":
-        raise TailqError("report needs runs=[a,b,...] (eval dirs, run dirs or sweep dirs)")
-    return [str(v) for v in value] if isinstance(value, ListConfig | list) else [str(value)]
-
-
 def run(cfg: DictConfig) -> Path:
     settings = Settings.from_config(cfg)
-    metrics = collect(_entries(OmegaConf.select(cfg, "runs")), settings, cfg.get("dataset"))
+    entries = run_entries(OmegaConf.select(cfg, "runs"),
+                          "report needs runs=[a,b,...] (eval dirs, run dirs or sweep dirs)")
+    metrics = collect(entries, settings, cfg.get("dataset"))
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     out = new_run_dir(cfg.paths.root, "report", str(cfg.tag))
     return write_outputs(metrics, out, figures=bool(cfg.figures))

@@ -6,11 +6,13 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import shutil
+import socket
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +26,81 @@ __all__ = [
     "sha256_file",
     "provenance",
     "umask_mode",
+    "read_json",
+    "discard_on_failure",
+    "remove_stale_temps",
+    "fsync_dir",
 ]
+
+_HOST = "".join(c if c.isalnum() else "_" for c in socket.gethostname())[:40] or "host"
+# .<name>.<host>.<pid>.<random>.tmp: a temp whose writer has died is known by its pid
+_TEMP = re.compile(r"^\..+\.(?P<host>[A-Za-z0-9_]+)\.(?P<pid>\d+)\.[^.]+\.tmp$")
+
+
+def _temp_prefix(name: str) -> str:
+    return f".{name}.{_HOST}.{os.getpid()}."
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temps(directory: str | Path) -> int:
+    """Remove the temp files and folders a killed tailq process left in ``directory`` (only
+    this host's, whose pid is gone); returns how many.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / f".last.pt.{_HOST}.999999999.ab12.tmp").write_bytes(b"")
+        >>> remove_stale_temps(d), list(d.iterdir())
+        (1, [])
+    """
+    removed = 0
+    try:
+        entries = list(os.scandir(directory))
+    except FileNotFoundError:
+        return 0
+    for entry in entries:
+        m = _TEMP.match(entry.name)
+        if m is None or m["host"] != _HOST or _alive(int(m["pid"])):
+            continue
+        with contextlib.suppress(FileNotFoundError):
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path, ignore_errors=True)
+            else:
+                os.unlink(entry.path)
+            removed += 1
+    return removed
+
+
+def fsync_dir(directory: str | Path) -> None:
+    """Flush a directory's entries (a rename into it) to disk."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def discard_on_failure(path: str | Path, keep: Callable[[], bool] = lambda: False
+                       ) -> Iterator[Path]:
+    """Remove the new directory ``path`` if the block fails (an error, Ctrl-C), unless
+    ``keep()`` says what it holds is worth keeping (a resumable checkpoint)."""
+    path = Path(path)
+    try:
+        yield path
+    except BaseException:
+        if not keep():
+            shutil.rmtree(path, ignore_errors=True)
+        raise
 
 
 def umask_mode(directory: bool = False) -> int:
@@ -69,12 +145,14 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    remove_stale_temps(final.parent)
+    tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(final.name), suffix=".tmp", dir=final.parent))
     os.chmod(tmp, umask_mode(directory=True))
     try:
         yield tmp
         try:
             os.replace(tmp, final)
+            fsync_dir(final.parent)
         except OSError:
             if not final.is_dir():
                 raise
@@ -89,7 +167,8 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temps(path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path.name), suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, umask_mode())
         with os.fdopen(fd, "wb") as f:
@@ -119,6 +198,37 @@ def atomic_write_json(path: str | Path, obj: Any) -> Path:
         '{\\n  "a": 2,\\n  "b": 1\\n}\\n'
     """
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def read_json(path: str | Path, what: str) -> dict[str, Any]:
+    """A JSON object file written by tailq (``what`` names it in the error), or a
+    :class:`TailqError` saying why it cannot be used: missing, unreadable, not JSON, not an
+    object.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> bad = pathlib.Path(tempfile.mkdtemp()) / "summary.json"
+        >>> _ = bad.write_text("[1, 2")
+        >>> try:
+        ...     read_json(bad, "training summary")
+        ... except Exception as err:
+        ...     print(str(err).split(": ", 1)[1])
+        not a valid training summary (JSON: Expecting ',' delimiter: line 1 column 6 (char 5))
+    """
+    from tailq.errors import TailqError
+
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise TailqError(f"{path}: missing {what}") from None
+    except UnicodeDecodeError as err:
+        raise TailqError(f"{path}: not a valid {what} (not UTF-8: {err.reason})") from None
+    except json.JSONDecodeError as err:
+        raise TailqError(f"{path}: not a valid {what} (JSON: {err})") from None
+    if not isinstance(obj, dict):
+        raise TailqError(f"{path}: not a valid {what} (a JSON object is expected)")
+    return obj
 
 
 def git_sha() -> str | None:

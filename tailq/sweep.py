@@ -14,7 +14,7 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-from tailq.errors import TailqError
+from tailq.errors import user_message
 from tailq.runs import atomic_write_json
 
 __all__ = ["Job", "job", "SweepSummary", "summarise", "raise_pending", "exit_code"]
@@ -43,13 +43,6 @@ def _multirun() -> tuple[Path, int, list[str]] | None:
     return Path(hc.sweep.dir), int(hc.job.num), list(hc.overrides.task)
 
 
-def _is_user_error(err: BaseException) -> bool:
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    return isinstance(err, TailqError | HydraException | OmegaConfBaseException)
-
-
 @contextlib.contextmanager
 def job(cfg: DictConfig) -> Iterator[Job]:
     """Run one task. Outside a sweep, an error is re-raised by :func:`raise_pending` at the
@@ -74,9 +67,8 @@ def job(cfg: DictConfig) -> Iterator[Job]:
         record |= {"status": "done", "output": None if current.output is None
                    else str(current.output)}
     except Exception as err:
-        if _is_user_error(err):
-            message = str(err).strip().splitlines()[0] if str(err).strip() else repr(err)
-        else:
+        message = user_message(err)
+        if message is None:
             traceback.print_exc()
             message = f"internal error {type(err).__name__}: {err}"
         print(f"error: job {num} ({' '.join(overrides)}): {message}", file=sys.stderr,

@@ -18,8 +18,6 @@ def run(cfg: DictConfig) -> Path:
     if out.exists() and any(out.iterdir()):
         raise TailqError(f"{out}: output directory exists and is not empty; runs are never"
                          " overwritten, choose a new out=")
-    if int(cfg.recordings) < 1 or float(cfg.duration) <= 0:
-        raise TailqError("synth needs recordings >= 1 and duration > 0")
     if out.exists():
         out.rmdir()
     with atomic_dir(out) as tmp:

@@ -16,14 +16,22 @@ from rich.console import Console
 from tailq import logs
 from tailq.data.dataset import Prepared, load_prepared
 from tailq.device import fits_on, resolve_device
-from tailq.errors import TailqError
-from tailq.models import Normalizer, QuantileModel, build_model, load_model, save_model
+from tailq.errors import Interrupted, TailqError
+from tailq.models import (
+    Normalizer,
+    QuantileModel,
+    build_model,
+    load_model,
+    read_checkpoint,
+    save_model,
+)
 from tailq.models.base import pinball_loss
 from tailq.progress import progress
 from tailq.runs import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
+    discard_on_failure,
     new_run_dir,
     provenance,
 )
@@ -31,6 +39,10 @@ from tailq.runs import (
 __all__ = ["display_name", "validation_pinball", "fit", "run"]
 
 VAL_SEED = 12345  # fixed RNG for stochastic validation losses (AQF's Monte Carlo alphas)
+# keys or prefixes a resumed run takes; paths.* only say where new outputs would go
+RESUME_OVERRIDABLE = ("trainer.", "resume", "device", "progress", "paths.", "hydra.")
+RESUME_KEYS = ("epoch", "history", "best_val", "bad_epochs", "best_epoch", "best", "model",
+               "optim", "scheduler", "order_rng", "torch_rng")  # of last.pt
 
 
 def display_name(kind: str, hparams: dict) -> str:
@@ -174,10 +186,8 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                 loss = model.loss(s_train[idx].to(device, non_blocking=True),
                                   a_train[idx].to(device, non_blocking=True))
                 if not torch.isfinite(loss):
-                    raise TailqError(
-                        f"non-finite training loss at epoch {epoch}, batch {b}; training stopped."
-                        f" The last good checkpoint is {run_dir / 'last.pt'} (epoch"
-                        f" {state['epoch']}); try a lower trainer.lr")
+                    raise TailqError(f"non-finite training loss at epoch {epoch}, batch {b};"
+                                     f" {_after_divergence(run_dir, state['epoch'])}")
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if not _independent_qr(model):  # a global norm would couple QR's levels
@@ -188,8 +198,8 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
             model.eval()
             val = _val_loss(model, s_val, a_val, int(tcfg.eval_batch))
             if not torch.isfinite(val).all():
-                raise TailqError(f"non-finite validation loss at epoch {epoch}; training stopped."
-                                 f" The last good checkpoint is {run_dir / 'last.pt'}")
+                raise TailqError(f"non-finite validation loss at epoch {epoch};"
+                                 f" {_after_divergence(run_dir, state['epoch'])}")
             scheduler.step(float(val.sum()))
             improved = False
             for k in range(n_slots):
@@ -222,6 +232,13 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
     return state
 
 
+def _after_divergence(run_dir: Path, epochs_done: int) -> str:
+    if epochs_done == 0:
+        return "training stopped before its first epoch completed; try a lower trainer.lr"
+    return (f"training stopped. {run_dir / 'last.pt'} keeps epoch {epochs_done}:"
+            f" `tailq train resume={run_dir} trainer.lr=<lower>` continues from there")
+
+
 def _write_history(run_dir: Path, history: list[dict]) -> None:
     lines = ["epoch,train_loss,val_loss,seconds"] + [
         f"{h['epoch']},{h['train_loss']:.8g},{h['val_loss']:.8g},{h['seconds']:.4f}"
@@ -248,8 +265,15 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
     from hydra.core.hydra_config import HydraConfig
 
     if HydraConfig.initialized():
-        for override in HydraConfig.get().overrides.task:
-            key, _, value = override.partition("=")
+        changes = [o.lstrip("+~").partition("=") for o in HydraConfig.get().overrides.task]
+        refused = [k for k, _, _ in changes
+                   if not k.startswith(RESUME_OVERRIDABLE) and k not in RESUME_OVERRIDABLE]
+        if refused:
+            raise TailqError(
+                f"resume={run_dir} continues that run as it was configured; {', '.join(refused)}"
+                " would change its model or data. Start a new run for that; a resumed run"
+                " takes only trainer.*, device, progress and paths.* overrides")
+        for key, _, value in changes:
             if key.startswith("trainer."):
                 OmegaConf.update(saved, key, OmegaConf.create({"v": value}).v if value else None)
     return saved, run_dir
@@ -260,7 +284,7 @@ def run(cfg: DictConfig) -> Path:
     resume_state = None
     if cfg.resume:
         cfg, run_dir = _resume_config(cfg)
-        resume_state = torch.load(run_dir / "last.pt", map_location="cpu", weights_only=True)
+        resume_state = read_checkpoint(run_dir / "last.pt", RESUME_KEYS)
     torch.set_num_threads(int(cfg.trainer.threads))
     if cfg.dataset:
         prepared = load_prepared(cfg.dataset)
@@ -281,20 +305,39 @@ def run(cfg: DictConfig) -> Path:
     model = build_model(kind, len(prepared.feature_names), len(prepared.action_names), norm,
                         **hparams).to(device)
     name = display_name(kind, hparams)
-    if resume_state is None:
-        root, sub = _run_root(cfg)
-        run_dir = new_run_dir(root, sub, f"{name}-{prepared.feature_set}")
+    train, val = _place([_tensors(prepared, "train"), _tensors(prepared, "val")], device)
+    if resume_state is not None:
+        return _train_into(run_dir, cfg, model, prepared, train, val, resume_state)
+    root, sub = _run_root(cfg)
+    run_dir = new_run_dir(root, sub, f"{name}-{prepared.feature_set}")
+    # A run that fails before its first checkpoint leaves nothing; after it, the run is
+    # resumable and kept.
+    with discard_on_failure(run_dir, keep=lambda: (run_dir / "last.pt").is_file()):
         logs.attach(run_dir)  # epochs stream into log.txt as they end
         cfg = copy.deepcopy(cfg)
         OmegaConf.update(cfg, "dataset", str(prepared.path.resolve()))
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        return _train_into(run_dir, cfg, model, prepared, train, val, None)
 
-    train, val = _place([_tensors(prepared, "train"), _tensors(prepared, "val")], device)
-    state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
-                show_progress=bool(cfg.progress))
+
+def _train_into(run_dir: Path, cfg: DictConfig, model: QuantileModel, prepared: Prepared,
+                train: tuple, val: tuple, resume_state: dict | None) -> Path:
+    """Fit ``model`` in ``run_dir`` and write its summary; Ctrl-C leaves it resumable."""
+    kind, hparams, levels = model.kind, model.hparams, [float(x) for x in cfg.quantiles.levels]
+    name = display_name(kind, hparams)
+    try:
+        state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
+                    show_progress=bool(cfg.progress))
+    except KeyboardInterrupt:
+        if not (run_dir / "last.pt").is_file():
+            raise
+        raise Interrupted(f"interrupted; {run_dir} keeps its last completed epoch:"
+                          f" `tailq train resume={run_dir}` continues it") from None
+    device = next(model.parameters()).device
     seconds = sum(h["seconds"] for h in state["history"])  # resumed runs include earlier epochs
     if not state["best"]:
         raise TailqError(f"{run_dir}: no epoch was trained (trainer.epochs={cfg.trainer.epochs})")
+    hparams = dict(hparams)
     best = load_model(run_dir / "model.pt", map_location=device)
     pinball = validation_pinball(best, *val, levels)  # (L, D)
     summary = {

@@ -124,12 +124,16 @@ def _walk(node: Any, prefix: str) -> Iterable[tuple[str, Any, Rule]]:
     if not isinstance(node, DictConfig):
         return
     schema = OmegaConf.get_type(node)
-    rules = {}
+    rules, known = {}, None
     if schema is not None and dataclasses.is_dataclass(schema):
         rules = {f.name: f.metadata["check"] for f in dataclasses.fields(schema)
                  if "check" in f.metadata}
+        known = {f.name for f in dataclasses.fields(schema)}
     for key in node:
         full = f"{prefix}{key}"
+        if known is not None and key not in known:  # added with +key=...: nothing reads it
+            yield full, node[key], lambda _value: "is not a setting (a typo?); remove it"
+            continue
         if OmegaConf.is_missing(node, key):
             continue
         value = node[key]
@@ -139,7 +143,9 @@ def _walk(node: Any, prefix: str) -> Iterable[tuple[str, Any, Rule]]:
     cross = getattr(schema, "cross_check", None)
     if cross is not None:
         for key, message in cross(node):
-            yield f"{prefix}{key}", node[key], lambda _value, m=message: m
+            # a cross-field message names its other keys relative to the node: {prefix}
+            text = message.format(prefix=prefix)
+            yield f"{prefix}{key}", node[key], lambda _value, m=text: m
 
 
 def check(cfg: Any) -> None:

@@ -169,7 +169,7 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path: Path):
     assert (outcome["done"], outcome["failed"]) == (2, 1)
     assert [j["status"] for j in outcome["jobs"]] == ["done", "failed", "done"]
     assert "duration=-1" in outcome["jobs"][1]["overrides"]
-    assert "duration > 0" in outcome["jobs"][1]["error"]
+    assert "duration=-1.0: must be a positive number" in outcome["jobs"][1]["error"]
     assert (tmp_path / "syn2" / "01_tracks.csv").is_file()
     assert "sweep: 2 done, 1 failed" in proc.stdout
     assert "Traceback" not in proc.stderr

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,10 +11,48 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from tailq.errors import TailqError
+from tailq.runs import read_json
 
-__all__ = ["SCHEMA_VERSION", "Prepared", "load_prepared"]
+__all__ = ["SCHEMA_VERSION", "SPLIT_FILES", "file_digest", "verify_files", "Prepared",
+           "load_prepared"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the manifest holds digests of its own split files
+SPLIT_FILES = ("train.parquet", "val.parquet", "test.parquet")
+TAIL_BYTES = 1 << 16  # a parquet file's footer (schema, row groups, statistics) is in its tail
+
+
+def _tail_sha256(path: Path) -> str:
+    import hashlib
+
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - TAIL_BYTES))
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def file_digest(path: str | Path) -> dict:
+    """Size, SHA-256 and SHA-256 of the last 64 KiB of a file, for :func:`verify_files`."""
+    from tailq.runs import sha256_file
+
+    path = Path(path)
+    return {"size": path.stat().st_size, "sha256": sha256_file(path),
+            "tail_sha256": _tail_sha256(path)}
+
+
+def verify_files(directory: str | Path, digests: dict[str, dict], full: bool = False
+                 ) -> str | None:
+    """None when every file matches its digest, else what does not. The quick check (size and
+    footer hash) catches truncation, a swapped or rewritten file; ``full`` hashes every byte.
+    """
+    for name, want in digests.items():
+        path = Path(directory) / name
+        if not path.is_file():
+            return f"{name} is missing"
+        if path.stat().st_size != want["size"]:
+            return f"{name} has {path.stat().st_size} bytes, its manifest says {want['size']}"
+        if _tail_sha256(path) != want["tail_sha256"] or (
+                full and file_digest(path)["sha256"] != want["sha256"]):
+            return f"{name} does not match the hash in its manifest"
+    return None
 
 
 @dataclass
@@ -65,17 +102,19 @@ class Prepared:
             yield batch.to_pandas()
 
 
-def load_prepared(path: str | Path) -> Prepared:
-    """Open a prepared dataset directory, checking its manifest."""
+def load_prepared(path: str | Path, verify: str = "quick") -> Prepared:
+    """Open a prepared dataset directory, checking its manifest and that its split files are
+    the ones it describes (``verify``: ``quick`` size and footer, ``full`` every byte)."""
     path = Path(path)
     manifest_path = path / "manifest.json"
     if not manifest_path.is_file():
         raise TailqError(f"{path}: not a prepared dataset (no manifest.json); run `tailq prepare`")
-    try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise TailqError(f"{manifest_path}: unreadable manifest ({err})") from None
+    manifest = read_json(manifest_path, "dataset manifest")
     if manifest.get("schema_version") != SCHEMA_VERSION:
         raise TailqError(f"{manifest_path}: schema_version {manifest.get('schema_version')} is not"
                          f" {SCHEMA_VERSION}; prepare the data again")
+    problem = verify_files(path, manifest.get("outputs") or {}, full=verify == "full")
+    if problem or not manifest.get("outputs"):
+        raise TailqError(f"{path}: corrupt prepared dataset: {problem or 'no file digests'};"
+                         " run `tailq prepare` again (it rebuilds it)")
     return Prepared(path=path, manifest=manifest)

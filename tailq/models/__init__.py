@@ -2,7 +2,14 @@
 
 from tailq.models.base import QuantileModel, as_alphas, pinball_loss
 from tailq.models.normalizer import Normalizer
-from tailq.models.registry import MODELS, build_model, load_model, register, save_model
+from tailq.models.registry import (
+    MODELS,
+    build_model,
+    load_model,
+    read_checkpoint,
+    register,
+    save_model,
+)
 
 # The model modules register themselves on import, so they come after the registry.
 from tailq.models.anf import ANF  # isort: skip
@@ -12,6 +19,6 @@ from tailq.models.qr import QR  # isort: skip
 
 __all__ = [
     "QuantileModel", "Normalizer", "pinball_loss", "as_alphas",
-    "MODELS", "register", "build_model", "save_model", "load_model",
+    "MODELS", "register", "build_model", "save_model", "read_checkpoint", "load_model",
     "QR", "DGP", "ANF", "AQF",
 ]

@@ -7,11 +7,12 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Normalizer"]
+__all__ = ["MIN_STD", "Normalizer"]
 
-# A (near-)constant train column would divide by zero; it carries no information, so leave it
-# unscaled instead.
-_MIN_STD = 1e-8
+# A (near-)constant train column would divide by (almost) zero and map a test value one unit
+# away to ~1e6; it carries no information, so it is left unscaled instead. prepare writes the
+# raw std, and datasets of older versions floored it at exactly this value.
+MIN_STD = 1e-6
 
 
 def _vector(values: Tensor | Sequence[float], name: str) -> Tensor:
@@ -66,7 +67,7 @@ class Normalizer(nn.Module):
             std = stats[f"{kind}_std"]
             if (std < 0).any():
                 raise ValueError(f"{kind} std must be non-negative, got {std.tolist()}")
-            stats[f"{kind}_std"] = torch.where(std < _MIN_STD, torch.ones_like(std), std)
+            stats[f"{kind}_std"] = torch.where(std <= MIN_STD, torch.ones_like(std), std)
         for name, value in stats.items():
             self.register_buffer(name, value)
 

@@ -14,7 +14,7 @@ from tailq.models.base import QuantileModel
 from tailq.models.normalizer import Normalizer
 from tailq.runs import atomic_write_bytes
 
-__all__ = ["MODELS", "register", "build_model", "save_model", "load_model"]
+__all__ = ["MODELS", "register", "build_model", "save_model", "read_checkpoint", "load_model"]
 
 MODELS: dict[str, type[QuantileModel]] = {}
 
@@ -75,11 +75,46 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Qu
         >>> torch.equal(load_model(path).quantiles(s, [0.1]), model.quantiles(s, [0.1]))
         True
     """
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    config = dict(ckpt["config"])
-    model = build_model(
-        ckpt["kind"], config.pop("n_features"), config.pop("n_actions"),
-        Normalizer.from_dict(ckpt["norm"]), **config,
-    )
-    model.load_state_dict(ckpt["state_dict"])
+    ckpt = read_checkpoint(path, ("kind", "config", "state_dict", "norm"), map_location)
+    try:
+        config = dict(ckpt["config"])
+        model = build_model(
+            ckpt["kind"], config.pop("n_features"), config.pop("n_actions"),
+            Normalizer.from_dict(ckpt["norm"]), **config,
+        )
+        model.load_state_dict(ckpt["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError, TailqError) as err:
+        raise TailqError(f"{path}: not a usable tailq model checkpoint ({_first_line(err)})"
+                         ) from None
     return model.eval()
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def read_checkpoint(path: str | Path, keys: tuple[str, ...],
+                    map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """A checkpoint dict holding ``keys``, loaded with ``weights_only=True`` (tensors and
+    plain containers only: a pickle that would run code is refused), or a :class:`TailqError`
+    saying why it cannot be used (missing, truncated, not a checkpoint, unsafe, incomplete).
+    """
+    import pickle
+
+    path = Path(path)
+    if not path.is_file():
+        raise TailqError(f"{path}: missing checkpoint")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError,
+            ImportError, IndexError, KeyError, TypeError, OSError) as err:
+        unsafe = "unsupported global" in str(err).lower()
+        why = ("it holds objects other than tensors, which tailq refuses to unpickle" if unsafe
+               else _first_line(err).split(". ")[0].removeprefix("Weights only load failed"))
+        why = why.strip(" .:") or "corrupt"
+        raise TailqError(f"{path}: not a readable checkpoint ({why}); train again") from None
+    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise TailqError(f"{path}: not a tailq checkpoint (no {', '.join(missing)})")
+    return ckpt

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import json
 import math
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from tailq.runs import (
     atomic_write_text,
     new_run_dir,
     provenance,
+    read_json,
 )
 
 __all__ = ["ENGINES", "run"]
@@ -45,7 +45,7 @@ def _training_run(path: Path) -> dict:
     if not ((path / "summary.json").is_file() and (path / "model.pt").is_file()):
         raise TailqError(f"{path}: not a training run (needs summary.json and model.pt);"
                          " pass run=<a tailq train output directory>")
-    return json.loads((path / "summary.json").read_text(encoding="utf-8"))
+    return read_json(path / "summary.json", "training summary")
 
 
 def _check_levels(model, alphas: list[float]) -> None:

@@ -1,0 +1,592 @@
+"""The bad-input and fault battery: every case exits 2 (130 for Ctrl-C) with one line naming
+the problem, no traceback, and writes nothing."""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from conftest import EDGE, TINY_DATA
+
+from tailq.cli import main
+
+# --- running a case -----------------------------------------------------------------------
+
+
+def _snapshot(*roots: Path) -> dict[str, tuple[int, int]]:
+    out = {}
+    for root in roots:
+        for dirpath, dirnames, filenames in os.walk(root):
+            for name in dirnames + filenames:
+                p = Path(dirpath) / name
+                st = p.lstat()
+                out[str(p)] = (st.st_size, st.st_mtime_ns if p.is_file() else 0)
+    return out
+
+
+def _run(args: list[str], cwd: Path, capsys) -> tuple[int, str, str]:
+    old = Path.cwd()
+    os.chdir(cwd)
+    try:
+        code = main(list(args))
+    finally:
+        os.chdir(old)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _assert_one_line(code: int, err: str, want_code: int, needles: tuple[str, ...]) -> None:
+    assert "Traceback" not in err, err
+    lines = [line for line in err.strip().splitlines() if line.startswith("error: ")]
+    assert code == want_code, (code, err)
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+# --- what the cases build on --------------------------------------------------------------
+
+
+@dataclass
+class Built:
+    """A tiny prepared dataset and trained runs, made once for the whole battery."""
+
+    root: Path
+    dataset: Path
+    qr: Path
+    dgp: Path
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Built:
+    root = tmp_path_factory.mktemp("built")
+    import io
+    from contextlib import redirect_stderr, redirect_stdout
+
+    def cli(*args: str) -> Path:
+        buf = io.StringIO()
+        with redirect_stdout(buf), redirect_stderr(io.StringIO()):
+            assert main([*args, f"paths.root={root}", "progress=false"]) == 0
+        return Path(buf.getvalue().strip().splitlines()[-1].removeprefix("output: "))
+
+    dataset = cli("prepare", *TINY_DATA)
+    qr = cli("train", f"dataset={dataset}", "model=qr", "trainer.epochs=1",
+             "quantiles.levels=[0.1,0.5,0.9]")
+    dgp = cli("train", f"dataset={dataset}", "model=dgp", "trainer.epochs=1")
+    return Built(root, dataset, qr, dgp)
+
+
+@dataclass
+class Case:
+    """One bad input: ``setup(tmp, built)`` returns the CLI arguments (and may write inputs
+    into ``tmp/in``, which is snapshotted after setup)."""
+
+    id: str
+    setup: Callable[[Path, Built], list[str]]
+    needles: tuple[str, ...] = ()
+    code: int = 2
+
+
+CASES: list[Case] = []
+
+
+def case(id_: str, *needles: str, code: int = 2):
+    def register(setup):
+        CASES.append(Case(id_, setup, needles, code))
+        return setup
+    return register
+
+
+def args_case(id_: str, args: list[str], *needles: str) -> None:
+    """A case that needs no files: the arguments alone are bad."""
+    CASES.append(Case(id_, lambda tmp, b, a=args: list(a), needles))
+
+
+# --- 1. values of the wrong type ---------------------------------------------------------
+
+for sub, key, value, needle in [
+    ("synth", "recordings", "abc", "Integer"), ("synth", "duration", "fast", "Float"),
+    ("synth", "seed", "x", "Integer"), ("synth", "params.road_length", "long", "Float"),
+    ("train", "trainer.lr", "abc", "Float"), ("train", "trainer.seed", "abc", "Integer"),
+    ("train", "trainer.epochs", "1.5", "Integer"), ("train", "trainer.batch_size", "big", ""),
+    ("train", "model.hparams.hidden", "abc", ""),
+    ("train", "model.hparams.noncrossing", "maybe", ""),
+    ("train", "progress", "sometimes", ""), ("train", "quantiles.levels", "[a]", ""),
+    ("train", "quantiles.levels", "0.5", ""), ("train", "data.stride", "fast", ""),
+    ("train", "data.classes", "Car", ""), ("prepare", "workers", "abc", ""),
+    ("prepare", "data.recordings", "[a]", ""), ("prepare", "split.seed", "[1]", ""),
+    ("evaluate", "bootstrap.n", "many", ""), ("evaluate", "batch_rows", "1e9x", ""),
+    ("evaluate", "levels", "[x]", ""), ("rollout", "rollout.idm.a_max", "strong", ""),
+    ("rollout", "rollout.scenarios", "all", ""), ("rollout", "rollout.alphas", "half", ""),
+    ("report", "crps_grid", "fine", ""),
+]:
+    extra = {"synth": ["out=o"], "evaluate": ["run=r"], "rollout": ["run=r"],
+             "report": ["runs=[r]"]}.get(sub, [])
+    args_case(f"type-{sub}-{key}={value}", [sub, *extra, f"{key}={value}"],
+              f"{key}={value}", *([needle] if needle else []))
+
+# --- 2. values out of range --------------------------------------------------------------
+
+for key, value in [
+    ("trainer.batch_size", "0"), ("trainer.batch_size", "-5"), ("trainer.eval_batch", "0"),
+    ("trainer.threads", "0"), ("trainer.lr", "-1"), ("trainer.lr", "0"), ("trainer.lr", "inf"),
+    ("trainer.epochs", "0"), ("trainer.epochs", "-1"), ("trainer.patience", "0"),
+    ("trainer.lr_patience", "-1"), ("trainer.lr_factor", "0"), ("trainer.lr_factor", "1"),
+    ("trainer.lr_factor", "2"), ("trainer.weight_decay", "-1"), ("trainer.grad_clip", "0"),
+    ("model.hparams.hidden", "0"), ("model.hparams.depth", "0"), ("model.hparams.depth", "-1"),
+    ("quantiles.levels", "[0.5,1.5]"), ("quantiles.levels", "[0]"), ("quantiles.levels", "[1]"),
+    ("quantiles.levels", "[]"), ("quantiles.levels", "[0.5,0.5]"),
+    ("quantiles.levels", "[-0.1,0.5]"), ("quantiles.levels", "[nan]"),
+    ("data.stride", "0"), ("data.stride", "-1"), ("data.min_follow_s", "-1"),
+    ("data.action_offset", "-1"), ("data.thw_max", "0"), ("data.thw_min", "-1"),
+    ("data.thw_min", "20"), ("data.lane_change_margin_s", "-1"), ("data.recordings", "0"),
+    ("data.recordings", "100"), ("data.duration", "0"), ("data.duration", "-3"),
+    ("split.fractions.train", "1.1"), ("split.fractions.train", "-0.7"),
+    ("split.by", "driver"), ("features", "3d"), ("coupling.name", "spline"),
+    ("features.name", "3d"),
+]:
+    args_case(f"range-train-{key}={value}", ["train", f"{key}={value}"],
+              key.removesuffix(".train"))
+
+for model, key, value in [
+    ("aqf", "n_alpha", "0"), ("aqf", "alpha_sampling", "sobol"), ("aqf", "tail_mix", "0"),
+    ("aqf", "tail_mix", "2"), ("aqf", "tail_eps", "0"), ("aqf", "tail_eps", "0.5"),
+    ("aqf", "n_transforms", "0"), ("anf", "context", "0"), ("anf", "made_hidden", "0"),
+    ("anf", "made_depth", "0"), ("dgp", "hidden", "0"),
+]:
+    args_case(f"range-{model}-{key}={value}",
+              ["train", f"model={model}", f"model.hparams.{key}={value}"],
+              f"model.hparams.{key}")
+
+for args, needle in [
+    (["prepare", "workers=0"], "workers"),
+    (["prepare", "data=highd", "data.root=x", "data.recordings=[]"], "data.recordings"),
+    (["prepare", "data=highd", "data.root=x", "data.recordings=[0]"], "data.recordings"),
+    (["prepare", "balance=oversample", "balance.bins=0"], "balance.bins"),
+    (["prepare", "balance=oversample", "balance.max_weight=0.5"], "balance.max_weight"),
+    (["prepare", "split.fractions={train:0.9,val:0.9,test:0.15}"], "sum to 1"),
+    (["prepare", "verify=sometimes"], "verify"),
+    (["synth", "out=o", "recordings=0"], "recordings"),
+    (["synth", "out=o", "recordings=100"], "recordings"),
+    (["synth", "out=o", "duration=0"], "duration"),
+    (["evaluate", "run=r", "levels=[1.5]"], "levels"),
+    (["evaluate", "run=r", "levels=[]"], "levels"),
+    (["evaluate", "run=r", "bootstrap.n=-1"], "bootstrap.n"),
+    (["evaluate", "run=r", "bootstrap.ci=1"], "bootstrap.ci"),
+    (["evaluate", "run=r", "bootstrap.ci=0"], "bootstrap.ci"),
+    (["evaluate", "run=r", "bootstrap.method=jackknife"], "bootstrap.method"),
+    (["evaluate", "run=r", "crps_grid=-1"], "crps_grid"),
+    (["evaluate", "run=r", "batch_rows=0"], "batch_rows"),
+    (["evaluate", "run=r", "subset=all"], "subset"),
+    (["evaluate", "run=r", "intervals={x:[0.9,0.1]}"], "intervals"),
+    (["rollout", "run=r", "rollout.scenarios=0"], "rollout.scenarios"),
+    (["rollout", "run=r", "rollout.samples=0"], "rollout.samples"),
+    (["rollout", "run=r", "rollout.duration=0"], "rollout.duration"),
+    (["rollout", "run=r", "rollout.alphas=[1.5]"], "rollout.alphas"),
+    (["rollout", "run=r", "rollout.alphas=[]"], "rollout.alphas"),
+    (["rollout", "run=r", "rollout.engine=carla"], "rollout.engine"),
+    (["rollout", "run=r", "rollout.policy=human"], "rollout.policy"),
+    (["rollout", "run=r", "rollout.mode=random"], "rollout.mode"),
+    (["rollout", "run=r", "rollout.plot_scenarios=-1"], "rollout.plot_scenarios"),
+    (["rollout", "run=r", "rollout.idm.a_max=0"], "rollout.idm.a_max"),
+    (["rollout", "run=r", "rollout.idm.time_headway=-1"], "rollout.idm.time_headway"),
+    (["report", "runs=[r]", "batch_rows=0"], "batch_rows"),
+]:
+    args_case("range-" + "-".join(args[:1] + args[-1:]), args, needle)
+
+# --- 3. Hydra's own errors ---------------------------------------------------------------
+
+for args, needle in [
+    (["train", "model=foo"], "model/foo"), (["train", "trainer.epoch=2"], "trainer.epoch"),
+    (["train", "paths.root=/tmp/a,b"], "Ambiguous"), (["train", "+model.hparams.widht=3"], "widht"),
+    (["train", "data=nope"], "data/nope"), (["train", "coupling=spline"], "coupling/spline"),
+    (["prepare", "features=3d"], "features/3d"), (["evaluate", "run=r", "nonsense=1"],
+                                                   "nonsense"),
+    (["synth"], "out"), (["evaluate"], "run"), (["rollout"], "run"),
+    (["report"], "runs"), (["train", "trainer=fast"], "trainer/fast"),
+]:
+    args_case("hydra-" + "-".join(args), args, needle)
+
+# --- 4. devices --------------------------------------------------------------------------
+
+for sub in ("train", "evaluate", "rollout"):
+    for dev in ("gpu", "tpu:0", "cpu:1"):
+        extra = ["run=r"] if sub != "train" else list(TINY_DATA)
+        args_case(f"device-{sub}-{dev}", [sub, *extra, f"device={dev}"], f"device={dev!r}",
+                  "is not a device")
+
+
+def _no_cuda() -> bool:
+    import torch
+
+    return not torch.cuda.is_available()
+
+
+if _no_cuda():
+    for sub in ("train", "evaluate", "rollout"):
+        extra = ["run=r"] if sub != "train" else list(TINY_DATA)
+        args_case(f"device-{sub}-cuda-absent", [sub, *extra, "device=cuda:1"],
+                  "CUDA is not available")
+
+# --- 5. files: runs, checkpoints, manifests, datasets ---------------------------------------
+
+
+def _copy_run(b: Built, tmp: Path, which: str = "qr") -> Path:
+    dst = tmp / "in" / which
+    shutil.copytree(getattr(b, which), dst)
+    return dst
+
+
+def _corrupt(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    payload = {
+        "truncate": data[: max(1, len(data) // 3)], "empty": b"", "random": os.urandom(4096),
+        "json-list": b"[1, 2, 3]", "json-bad": b'{"name": ', "binary": b"\xff\xfe\x00garbage",
+        "zero-tail": data[:-64] + b"\0" * 64,
+    }[how]
+    path.write_bytes(payload)
+
+
+def _evil_pickle(path: Path) -> None:
+    import torch
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned > /tmp/tailq-pwned",))
+
+    torch.save({"kind": Evil()}, path)
+
+
+for sub in ("evaluate", "rollout"):
+    for how in ("truncate", "empty", "random", "zero-tail"):
+        @case(f"ckpt-{sub}-model.pt-{how}", "model.pt", "checkpoint")
+        def _(tmp, b, sub=sub, how=how):
+            run = _copy_run(b, tmp)
+            _corrupt(run / "model.pt", how)
+            return [sub, f"run={run}"]
+
+    @case(f"ckpt-{sub}-model.pt-code-pickle", "model.pt", "refuses to unpickle")
+    def _(tmp, b, sub=sub):
+        run = _copy_run(b, tmp)
+        _evil_pickle(run / "model.pt")
+        return [sub, f"run={run}"]
+
+    for how in ("json-bad", "json-list", "binary", "empty"):
+        @case(f"summary-{sub}-{how}", "summary.json")
+        def _(tmp, b, sub=sub, how=how):
+            run = _copy_run(b, tmp)
+            _corrupt(run / "summary.json", how)
+            return [sub, f"run={run}"]
+
+    @case(f"run-{sub}-missing-dir", "no such run" if sub == "evaluate" else "not a training")
+    def _(tmp, b, sub=sub):
+        return [sub, f"run={tmp / 'nope'}"]
+
+    @case(f"run-{sub}-not-a-run", "not a training run" if sub == "rollout" else "neither")
+    def _(tmp, b, sub=sub):
+        (tmp / "in" / "empty").mkdir(parents=True)
+        return [sub, f"run={tmp / 'in' / 'empty'}"]
+
+for how in ("truncate", "empty", "random"):
+    @case(f"ckpt-resume-last.pt-{how}", "last.pt")
+    def _(tmp, b, how=how):
+        run = _copy_run(b, tmp)
+        _corrupt(run / "last.pt", how)
+        return ["train", f"resume={run}"]
+
+
+@case("ckpt-resume-last.pt-code-pickle", "last.pt", "refuses to unpickle")
+def _(tmp, b):
+    run = _copy_run(b, tmp)
+    _evil_pickle(run / "last.pt")
+    return ["train", f"resume={run}"]
+
+
+@case("resume-not-a-run", "not a resumable training run")
+def _(tmp, b):
+    return ["train", f"resume={tmp}"]
+
+
+for override in ("model=dgp", "data.stride=2", "features=2d", "quantiles=tails"):
+    @case(f"resume-refuses-{override}", "would change its model or data",
+          override.split("=")[0])
+    def _(tmp, b, override=override):
+        return ["train", f"resume={_copy_run(b, tmp)}", override]
+
+for how in ("json-bad", "json-list", "binary", "empty"):
+    @case(f"manifest-{how}", "manifest.json")
+    def _(tmp, b, how=how):
+        data = tmp / "in" / "data"
+        shutil.copytree(b.dataset, data)
+        _corrupt(data / "manifest.json", how)
+        return ["train", f"dataset={data}"]
+
+for name, how in (("train.parquet", "truncate"), ("val.parquet", "zero-tail"),
+                  ("test.parquet", "random")):
+    @case(f"dataset-corrupt-{name}-{how}", "corrupt prepared dataset", name)
+    def _(tmp, b, name=name, how=how):
+        data = tmp / "in" / "data"
+        shutil.copytree(b.dataset, data)
+        _corrupt(data / name, how)
+        return ["train", f"dataset={data}"]
+
+
+@case("dataset-val-copied-over-train", "corrupt prepared dataset", "train.parquet")
+def _(tmp, b):
+    data = tmp / "in" / "data"
+    shutil.copytree(b.dataset, data)
+    shutil.copy(data / "val.parquet", data / "train.parquet")
+    return ["train", f"dataset={data}"]
+
+
+@case("dataset-missing", "not a prepared dataset")
+def _(tmp, b):
+    return ["train", f"dataset={tmp / 'nope'}"]
+
+
+@case("report-no-runs", "runs")
+def _(tmp, b):
+    return ["report", "runs=[]"]
+
+
+@case("report-missing-run", "no such run")
+def _(tmp, b):
+    return ["report", f"runs=[{tmp / 'nope'}]"]
+
+
+@case("report-bad-metrics", "metrics.json")
+def _(tmp, b):
+    (tmp / "in" / "ev").mkdir(parents=True)
+    (tmp / "in" / "ev" / "metrics.json").write_text("{oops")
+    return ["report", f"runs=[{tmp / 'in' / 'ev'}]"]
+
+
+@case("synth-out-not-empty", "not empty")
+def _(tmp, b):
+    (tmp / "in" / "full").mkdir(parents=True)
+    (tmp / "in" / "full" / "keep.txt").write_text("mine")
+    return ["synth", f"out={tmp / 'in' / 'full'}", "duration=1"]
+
+
+@case("synth-out-is-a-file")
+def _(tmp, b):
+    (tmp / "in").mkdir()
+    (tmp / "in" / "file").write_text("x")
+    return ["synth", f"out={tmp / 'in' / 'file'}", "duration=1"]
+
+
+@case("paths-root-is-a-file", "paths.root", "is a file")
+def _(tmp, b):
+    (tmp / "in").mkdir()
+    (tmp / "in" / "root").write_text("x")
+    return ["prepare", *TINY_DATA, f"paths.root={tmp / 'in' / 'root'}"]
+
+
+@case("paths-root-not-permitted", "/sys/tailq")
+def _(tmp, b):
+    return ["prepare", *TINY_DATA, "paths.root=/sys/tailq"]
+
+
+@case("rollout-alpha-not-a-trained-level", "not among the levels")
+def _(tmp, b):
+    return ["rollout", f"run={b.qr}", "rollout.alphas=[0.3]", "rollout.mode=fixed"]
+
+
+@case("hydra-plus-adds-a-key-nothing-reads", "trainer.typo", "not a setting")
+def _(tmp, b):
+    return ["train", f"dataset={b.dataset}", "+trainer.typo=1"]
+
+
+@case("evaluate-baseline-unknown", "baseline")
+def _(tmp, b):
+    return ["evaluate", f"run={b.qr}", "baseline=QRX", "bootstrap.n=2"]
+
+
+@case("evaluate-dataset-of-other-features", "trained on features")
+def _(tmp, b):
+    return ["evaluate", f"run={b.dgp}", f"dataset={_two_d(b)}", "bootstrap.n=2"]
+
+
+def _two_d(b: Built) -> Path:
+    import io
+    from contextlib import redirect_stderr, redirect_stdout
+
+    buf = io.StringIO()
+    with redirect_stdout(buf), redirect_stderr(io.StringIO()):
+        main(["prepare", *TINY_DATA, "features=2d", f"paths.root={b.root}", "progress=false"])
+    return Path(buf.getvalue().strip().splitlines()[-1].removeprefix("output: "))
+
+
+# --- 6. recordings ------------------------------------------------------------------------
+
+
+def _edge(tmp: Path) -> Path:
+    dst = tmp / "in" / "edge"
+    shutil.copytree(EDGE, dst)
+    return dst
+
+
+def _edit_cell(path: Path, row: int, column: str, value: str) -> None:
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[row].split(",")
+    cells[header.index(column)] = value
+    lines[row] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+EDGE_DATA = ["data=highd", "data.stride=1", "data.min_follow_s=1"]
+
+for file, row, column, value, needle in [
+    ("tracks", 3, "xVelocity", "abc", "xVelocity"), ("tracks", 2, "x", "", "column x"),
+    ("tracks", 4, "xAcceleration", "nan", "xAcceleration"),
+    ("tracks", 4, "xAcceleration", "inf", "xAcceleration"),
+    ("tracks", 4, "xAcceleration", "1e300", "xAcceleration"),
+    ("tracks", 5, "laneId", "99", "laneId"), ("tracks", 5, "frame", "1.5", "frame"),
+    ("tracksMeta", 1, "drivingDirection", "3", "drivingDirection"),
+    ("tracksMeta", 1, "numFrames", "1", "numFrames"),
+    ("recordingMeta", 1, "frameRate", "0", "frameRate"),
+    ("recordingMeta", 1, "upperLaneMarkings", "x;y", "upperLaneMarkings"),
+]:
+    @case(f"csv-{file}-{column}={value or 'empty'}", f"01_{file}.csv", needle)
+    def _(tmp, b, file=file, row=row, column=column, value=value):
+        root = _edge(tmp)
+        _edit_cell(root / f"01_{file}.csv", row, column, value)
+        return ["prepare", *EDGE_DATA, f"data.root={root}"]
+
+for how, needle in (("missing-tracks", "01_tracks.csv"), ("empty-tracks", "empty"),
+                    ("header-only", "no rows"), ("truncated-row", "row")):
+    @case(f"csv-{how}", needle)
+    def _(tmp, b, how=how):
+        root = _edge(tmp)
+        path = root / "01_tracks.csv"
+        if how == "missing-tracks":
+            path.unlink()
+        elif how == "empty-tracks":
+            path.write_text("")
+        elif how == "header-only":
+            path.write_text(path.read_text().splitlines()[0] + "\n")
+        else:
+            text = path.read_text()
+            path.write_text(text[: len(text) // 2].rsplit(",", 3)[0] + "\n")
+        return ["prepare", *EDGE_DATA, f"data.root={root}"]
+
+
+@case("data-root-missing", "not a directory")
+def _(tmp, b):
+    return ["prepare", "data=highd", f"data.root={tmp / 'nope'}"]
+
+
+@case("data-root-empty", "no highD recordings")
+def _(tmp, b):
+    (tmp / "in" / "empty").mkdir(parents=True)
+    return ["prepare", "data=highd", f"data.root={tmp / 'in' / 'empty'}"]
+
+
+@case("data-root-absent", "data.root")
+def _(tmp, b):
+    return ["prepare", "data=highd"]
+
+
+@case("data-recording-absent", "not found")
+def _(tmp, b):
+    return ["prepare", *EDGE_DATA, f"data.root={_edge(tmp)}", "data.recordings=[7]"]
+
+
+# --- the battery ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("c", CASES, ids=[c.id for c in CASES])
+def test_bad_input(c: Case, built: Built, tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    args = c.setup(tmp_path, built)
+    if not any(a.startswith("paths.root=") for a in args):
+        args.append(f"paths.root={tmp_path / 'out'}")
+    if args[0] == "rollout" and not any(a.startswith("rollout.duration=") for a in args):
+        args.append("rollout.duration=1")  # the tiny data's pairs are short
+    before = _snapshot(tmp_path, built.root)
+    code, out, err = _run(args, tmp_path, capsys)
+    _assert_one_line(code, err, c.code, c.needles)
+    assert not Path("/tmp/tailq-pwned").exists()
+    after = _snapshot(tmp_path, built.root)
+    assert after == before, sorted(set(after) ^ set(before)) or "a file changed"
+
+
+def test_the_battery_is_large():
+    assert len(CASES) >= 150, len(CASES)
+
+
+# --- faults that need a process of their own ---------------------------------------------
+
+
+def _cli(args: list[str], cwd: Path, **kw) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "tailq", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, built: Built):
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))  # bytes per file
+
+    proc = _cli(["synth", f"out={tmp_path / 'syn'}", "recordings=1", "duration=30",
+                 f"paths.root={tmp_path / 'out'}"], tmp_path, preexec_fn=limit)
+    out, err = proc.communicate(timeout=120)
+    _assert_one_line(proc.returncode, err, 2, ("file size limit",))
+    assert not (tmp_path / "syn").exists()
+    assert [p.name for p in tmp_path.iterdir()] == []
+
+
+def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path: Path, built: Built):
+    proc = _cli(["train", f"dataset={built.dataset}", "model=aqf", "trainer.epochs=500",
+                 "trainer.batch_size=16", "progress=true", f"paths.root={tmp_path}"], tmp_path)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(tmp_path.glob("train/*/last.pt")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    error_lines = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(error_lines) == 1 and "resume=" in error_lines[0], err
+    run = next(tmp_path.glob("train/*"))
+    assert (run / "last.pt").is_file() and not list(run.glob(".*.tmp"))
+
+
+def test_killing_prepare_kills_its_workers(tmp_path: Path):
+    proc = _cli(["prepare", "data.recordings=2", "data.duration=400", "workers=2",
+                 "progress=false", f"paths.root={tmp_path}"], tmp_path)
+    deadline, workers = time.monotonic() + 120, []
+    while time.monotonic() < deadline and len(workers) < 2:
+        time.sleep(0.2)
+        workers = _children(proc.pid)
+    assert workers, "prepare never started its workers"
+    time.sleep(1.0)
+    proc.kill()
+    proc.communicate(timeout=30)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(p) for p in workers):
+        time.sleep(0.2)
+    assert not any(_alive(p) for p in workers), "workers outlived their parent"
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
