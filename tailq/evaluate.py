@@ -12,7 +12,13 @@ from rich.console import Console
 
 from tailq.data.dataset import Prepared, load_prepared
 from tailq.errors import TailqError
-from tailq.runs import atomic_write_json, new_run_dir, provenance, read_json
+from tailq.runs import (
+    atomic_write_json,
+    discard_on_failure,
+    new_run_dir,
+    provenance,
+    read_json,
+)
 from tailq.scoring import Method, Settings, baseline_index, score_dataset
 
 __all__ = [
@@ -195,4 +201,5 @@ def run(cfg: DictConfig) -> Path:
     metrics = evaluate_methods(methods, settings, cfg.get("dataset"))
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     out = new_run_dir(cfg.paths.root, "evaluate", str(cfg.tag))
-    return write_outputs(metrics, out, figures=bool(cfg.figures))
+    with discard_on_failure(out):  # a full disk or Ctrl-C leaves no half-written evaluation
+        return write_outputs(metrics, out, figures=bool(cfg.figures))

@@ -15,7 +15,7 @@ from tailq.evaluate import (
     run_entries,
     write_outputs,
 )
-from tailq.runs import new_run_dir, provenance, read_json
+from tailq.runs import discard_on_failure, new_run_dir, provenance, read_json
 from tailq.scoring import Settings
 
 __all__ = ["read_metrics", "merge_metrics", "collect", "run"]
@@ -86,4 +86,5 @@ def run(cfg: DictConfig) -> Path:
     metrics = collect(entries, settings, cfg.get("dataset"))
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     out = new_run_dir(cfg.paths.root, "report", str(cfg.tag))
-    return write_outputs(metrics, out, figures=bool(cfg.figures))
+    with discard_on_failure(out):
+        return write_outputs(metrics, out, figures=bool(cfg.figures))

@@ -26,6 +26,7 @@ from tailq.models import (
     save_model,
 )
 from tailq.models.base import pinball_loss
+from tailq.optim import LevelAdam, LevelPlateau
 from tailq.progress import progress
 from tailq.runs import (
     atomic_write_bytes,
@@ -143,31 +144,43 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
     s_train, a_train = train
     s_val, a_val = val
     device = next(model.parameters()).device
-    optimizer = torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
-                                 weight_decay=float(tcfg.weight_decay))
+    independent = _independent_qr(model)
+    n_slots = len(model.hparams["levels"]) if independent else 1
     # Pinball losses are not smooth: a constant step size stalls around the optimum, so the
-    # step is halved whenever validation stops improving for lr_patience epochs.
-    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimizer, factor=float(tcfg.lr_factor), patience=int(tcfg.lr_patience))
+    # step is multiplied by lr_factor whenever validation stops improving for lr_patience
+    # epochs. QR's levels each get their own Adam state and schedule, on their own loss.
+    if independent:
+        optimizer = LevelAdam(model.parameters(), n_slots, lr=float(tcfg.lr),
+                              weight_decay=float(tcfg.weight_decay))
+        scheduler = LevelPlateau(optimizer, float(tcfg.lr_factor), int(tcfg.lr_patience))
+    else:
+        optimizer = torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
+                                     weight_decay=float(tcfg.weight_decay))
+        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            optimizer, factor=float(tcfg.lr_factor), patience=int(tcfg.lr_patience))
     order = torch.Generator().manual_seed(int(tcfg.seed) + 1)
-    n_slots = len(model.hparams["levels"]) if _independent_qr(model) else 1
     if resume_state is None:
         state: dict[str, Any] = {"epoch": 0, "history": [], "best_val": [math.inf] * n_slots,
                                  "bad_epochs": [0] * n_slots, "best_epoch": [0] * n_slots,
                                  "best": {}}
     else:
         state = resume_state
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optim"])
-        scheduler.load_state_dict(state["scheduler"])
+        try:
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optim"])
+            scheduler.load_state_dict(state["scheduler"])
+        except (KeyError, ValueError, RuntimeError) as err:
+            raise TailqError(f"{run_dir / 'last.pt'}: cannot be resumed by this tailq version"
+                             f" ({str(err).splitlines()[0]}); start a new run") from None
         order.set_state(state["order_rng"])
         torch.set_rng_state(state["torch_rng"])
     batch, epochs, patience = int(tcfg.batch_size), int(tcfg.epochs), int(tcfg.patience)
 
     def freeze_stopped_levels() -> None:
-        if _independent_qr(model):  # a level that has early-stopped needs no more compute
-            model.set_trainable_levels(
-                [k for k in range(n_slots) if state["bad_epochs"][k] < patience])
+        if independent:  # an early-stopped level needs no more compute, and must not drift
+            going = [state["bad_epochs"][k] < patience for k in range(n_slots)]
+            model.set_trainable_levels([k for k in range(n_slots) if going[k]])
+            optimizer.set_active(going)
 
     freeze_stopped_levels()
     clip = float(tcfg.grad_clip)
@@ -200,7 +213,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
             if not torch.isfinite(val).all():
                 raise TailqError(f"non-finite validation loss at epoch {epoch};"
                                  f" {_after_divergence(run_dir, state['epoch'])}")
-            scheduler.step(float(val.sum()))
+            scheduler.step(val.tolist() if independent else float(val.sum()))
             improved = False
             for k in range(n_slots):
                 if state["bad_epochs"][k] >= patience:

@@ -590,3 +590,30 @@ def _alive(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_a_full_disk_during_evaluate_leaves_no_evaluation(tmp_path: Path, built: Built):
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4_000, 4_000))  # metrics.json is larger
+
+    proc = _cli(["evaluate", f"run={built.qr}", "bootstrap.n=5", "progress=false",
+                 f"paths.root={tmp_path}"], tmp_path, preexec_fn=limit)
+    out, err = proc.communicate(timeout=120)
+    _assert_one_line(proc.returncode, err, 2, ("file size limit",))
+    assert list((tmp_path / "evaluate").iterdir()) == []
+
+
+def test_temps_of_killed_runs_are_removed_by_the_next_run(tmp_path: Path, built: Built):
+    from tailq.runs import _HOST
+
+    run = tmp_path / "qr"
+    shutil.copytree(built.qr, run)
+    stale = [run / f".last.pt.{_HOST}.999999999.x1.tmp", run / f".model.pt.{_HOST}.999999998.y.tmp"]
+    for path in stale:
+        path.write_bytes(b"half")
+    other_host = run / ".last.pt.otherhost.999999999.z.tmp"  # maybe alive elsewhere: kept
+    other_host.write_bytes(b"theirs")
+    proc = _cli(["train", f"resume={run}", "trainer.epochs=2", "progress=false"], tmp_path)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert not any(p.exists() for p in stale) and other_host.exists()

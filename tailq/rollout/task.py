@@ -30,6 +30,7 @@ from tailq.runs import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
+    discard_on_failure,
     new_run_dir,
     provenance,
     read_json,
@@ -172,19 +173,20 @@ def run(cfg: DictConfig) -> Path:
 
     tag = str(r.tag) if r.get("tag") else f"{summary.get('name', 'model')}-{r.policy}-{r.mode}"
     out = new_run_dir(cfg.paths.root, "rollout", tag)
-    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-    _parquet(sc.table, out / "scenarios.parquet")
-    trajectories = concat_rollouts(results)
-    _parquet(trajectories, out / "trajectories.parquet")
-    _parquet(per_rollout, out / "rollout_metrics.parquet")
-    atomic_write_json(out / "metrics.json", _clean(metrics))
-    name = summary.get("name") or "model"
-    for i in range(min(int(r.plot_scenarios), sc.count)):
-        rec, fol, lead = (int(sc.table[c].iloc[i]) for c in ("recording_id", "follower_id",
-                                                               "leader_id"))
-        plot_scenario(trajectories, i, f"{name}: recording {rec}, follower {fol} behind {lead}",
-                      out / "figures" / f"scenario_{i:03d}.png")
-    plot_summary(table, f"{name}: {sc.count} scenarios, {sc.steps * sc.dt:g} s",
-                 out / "figures" / "summary.png")
+    with discard_on_failure(out):  # a full disk or Ctrl-C leaves no half-written rollout
+        atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        _parquet(sc.table, out / "scenarios.parquet")
+        trajectories = concat_rollouts(results)
+        _parquet(trajectories, out / "trajectories.parquet")
+        _parquet(per_rollout, out / "rollout_metrics.parquet")
+        atomic_write_json(out / "metrics.json", _clean(metrics))
+        name = summary.get("name") or "model"
+        for i in range(min(int(r.plot_scenarios), sc.count)):
+            rec, fol, lead = (int(sc.table[c].iloc[i]) for c in ("recording_id", "follower_id",
+                                                                   "leader_id"))
+            plot_scenario(trajectories, i, f"{name}: recording {rec}, follower {fol} behind"
+                          f" {lead}", out / "figures" / f"scenario_{i:03d}.png")
+        plot_summary(table, f"{name}: {sc.count} scenarios, {sc.steps * sc.dt:g} s",
+                     out / "figures" / "summary.png")
     _print(table)
     return out

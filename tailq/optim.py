@@ -1,0 +1,135 @@
+"""Per-level optimisation of stacked networks: Adam and a plateau schedule of their own each."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+__all__ = ["LevelAdam", "LevelPlateau"]
+
+
+class LevelAdam(torch.optim.Optimizer):
+    r"""Adam for parameters whose leading dimension stacks :math:`L` independent networks (QR's
+    one network per quantile level), with a learning rate, a step count and an on/off switch
+    per level.
+
+    Plain Adam is elementwise, but its learning rate and bias correction are shared: one
+    schedule stepped on the sum of the levels' losses halves every level's rate when the
+    centre levels plateau, and a level that has early-stopped keeps moving on its momentum.
+    Here each level trains exactly as it would alone, while the levels still share one batched
+    pass.
+
+    Arguments:
+        params: Parameters, each of shape :math:`(L, \dots)`.
+        n_levels: :math:`L`.
+        lr: The initial learning rate of every level.
+        betas: Adam's moment decay rates.
+        eps: Adam's denominator term.
+        weight_decay: L2 penalty added to the gradient (as :class:`torch.optim.Adam`).
+
+    Example:
+        >>> w = torch.nn.Parameter(torch.zeros(2, 3))
+        >>> opt = LevelAdam([w], n_levels=2, lr=0.1)
+        >>> opt.set_active([True, False])
+        >>> w.grad = torch.ones(2, 3)
+        >>> opt.step()
+        >>> w.detach()[:, 0]  # the inactive level does not move
+        tensor([-0.1000,  0.0000])
+    """
+
+    def __init__(self, params: Iterable[Tensor], n_levels: int, lr: float = 1e-3,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
+                 weight_decay: float = 0.0) -> None:
+        defaults = {"betas": betas, "eps": eps, "weight_decay": weight_decay,
+                    "level_lr": [float(lr)] * n_levels, "active": [True] * n_levels}
+        super().__init__(params, defaults)
+        self.n_levels = n_levels
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.dim() == 0 or p.shape[0] != n_levels:
+                    raise ValueError(f"LevelAdam needs parameters of shape ({n_levels}, ...),"
+                                     f" got {tuple(p.shape)}")
+
+    @property
+    def level_lr(self) -> list[float]:
+        """The learning rate of each level (shared by every parameter group)."""
+        return self.param_groups[0]["level_lr"]
+
+    def set_active(self, active: Sequence[bool]) -> None:
+        """Levels that are updated; the others keep their parameters and moments."""
+        for group in self.param_groups:
+            group["active"] = [bool(a) for a in active]
+
+    @torch.no_grad()
+    def step(self, closure: Any = None) -> None:  # noqa: D102 - Optimizer API
+        for group in self.param_groups:
+            beta1, beta2 = group["betas"]
+            active = torch.tensor(group["active"])  # (L,)
+            lr = torch.tensor(group["level_lr"], dtype=torch.float64)  # (L,)
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self.state[p]
+                if not state:
+                    state["step"] = torch.zeros(self.n_levels, dtype=torch.float64)
+                    state["exp_avg"] = torch.zeros_like(p)
+                    state["exp_avg_sq"] = torch.zeros_like(p)
+                state["step"] += active.double()
+                # per-level scalars in float64 on the host, as Adam's Python-float ones
+                bias1 = 1 - beta1 ** state["step"]
+                bias2_sqrt = (1 - beta2 ** state["step"]).sqrt()
+                step_size = torch.where(active, lr / bias1.clamp_min(1e-300), 0.0)
+                view = (self.n_levels,) + (1,) * (p.dim() - 1)
+                on = active.to(p.device).view(view)
+                grad = p.grad if group["weight_decay"] == 0 else p.grad.add(
+                    p, alpha=group["weight_decay"])
+                m, v = state["exp_avg"], state["exp_avg_sq"]
+                m.copy_(torch.where(on, m.lerp(grad, 1 - beta1), m))
+                v.copy_(torch.where(on, v * beta2 + (1 - beta2) * grad * grad, v))
+                denom = v.sqrt() / bias2_sqrt.clamp_min(1e-300).to(p).view(view) + group["eps"]
+                # where, not a product: a never-stepped level's 0/0 must not leak in
+                p.copy_(torch.where(on, p - step_size.to(p).view(view) * m / denom, p))
+
+
+class LevelPlateau:
+    """:class:`torch.optim.lr_scheduler.ReduceLROnPlateau` (mode min, relative threshold) per
+    level of a :class:`LevelAdam`, stepped on each level's own validation loss.
+
+    Example:
+        >>> opt = LevelAdam([torch.nn.Parameter(torch.zeros(2, 1))], n_levels=2, lr=1.0)
+        >>> plateau = LevelPlateau(opt, factor=0.5, patience=0)
+        >>> for losses in ([1.0, 1.0], [0.5, 1.0]):
+        ...     plateau.step(losses)
+        >>> opt.level_lr  # only the level that stopped improving is halved
+        [1.0, 0.5]
+    """
+
+    def __init__(self, optimizer: LevelAdam, factor: float, patience: int,
+                 threshold: float = 1e-4) -> None:
+        self.optimizer, self.factor, self.patience = optimizer, factor, patience
+        self.threshold = threshold
+        self.best = [math.inf] * optimizer.n_levels
+        self.bad = [0] * optimizer.n_levels
+
+    def step(self, losses: Sequence[float]) -> None:
+        lr, active = self.optimizer.level_lr, self.optimizer.param_groups[0]["active"]
+        for k, loss in enumerate(losses):
+            if not active[k]:
+                continue  # an early-stopped level's schedule is over
+            if float(loss) < self.best[k] * (1 - self.threshold):
+                self.best[k], self.bad[k] = float(loss), 0
+            else:
+                self.bad[k] += 1
+            if self.bad[k] > self.patience:
+                lr[k] *= self.factor
+                self.bad[k] = 0
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"best": list(self.best), "bad": list(self.bad)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.best, self.bad = list(state["best"]), list(state["bad"])
