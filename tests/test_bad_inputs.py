@@ -617,3 +617,22 @@ def test_temps_of_killed_runs_are_removed_by_the_next_run(tmp_path: Path, built:
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     assert not any(p.exists() for p in stale) and other_host.exists()
+
+
+def test_outputs_follow_the_umask(tmp_path: Path, capsys):
+    old = os.umask(0o022)
+    try:
+        code, out, err = _run(["synth", f"out={tmp_path / 'syn'}", "recordings=1", "duration=2",
+                               f"paths.root={tmp_path / 'out'}"], tmp_path, capsys)
+        assert code == 0, err
+        code, out, err = _run(["prepare", "data=highd", f"data.root={tmp_path / 'syn'}",
+                               "data.stride=1", "data.min_follow_s=0.5", "progress=false",
+                               f"paths.root={tmp_path / 'out'}"], tmp_path, capsys)
+        assert code == 0, err
+    finally:
+        os.umask(old)
+    dataset = Path(out.strip().splitlines()[-1].removeprefix("output: "))
+    for path in [tmp_path / "syn", dataset]:
+        assert path.stat().st_mode & 0o777 == 0o755, path
+    for path in [*(tmp_path / "syn").iterdir(), *dataset.iterdir()]:
+        assert path.stat().st_mode & 0o777 == 0o644, path

@@ -17,6 +17,7 @@ import torch
 from conftest import norm_ppf
 
 from tailq import tables
+from tailq.data.dataset import SCHEMA_VERSION, SPLIT_FILES, file_digest
 from tailq.data.features import ACTION_SETS, FEATURE_SETS
 from tailq.errors import TailqError
 from tailq.evaluate import evaluate_methods, find_runs, load_methods
@@ -53,13 +54,16 @@ def make_prepared(root: Path, feature_set: str = "1d", vehicles: int = 40, rows:
         pq.write_table(pa.Table.from_pandas(frame, preserve_index=False),
                        path / f"{split}.parquet")
     manifest = {
-        "schema_version": 1, "fingerprint": f"fp{feature_set}{seed}", "feature_set": feature_set,
+        "schema_version": SCHEMA_VERSION, "fingerprint": f"fp{feature_set}{seed}",
+        "feature_set": feature_set,
         "features": [{"name": f, "unit": "-"} for f in feats],
         "actions": [{"name": a_, "unit": "m/s^2"} for a_ in acts],
         "norm": {"features": {f: {"mean": float(frame[f].mean()), "std": float(frame[f].std())}
                               for f in feats},
                  "actions": {a_: {"mean": 0.0, "std": 0.3} for a_ in acts}},
         "rows": {"train": n, "val": n, "test": n}, "oracle": None,
+        # load_prepared refuses a dataset whose split files do not match these digests
+        "outputs": {name: file_digest(path / name) for name in SPLIT_FILES},
     }
     (path / "manifest.json").write_text(json.dumps(manifest))
     return path
@@ -255,3 +259,85 @@ def test_other_dataset_must_have_the_same_features(tmp_path):
     metrics = evaluate_methods(methods, Settings(bootstrap_n=0, crps_grid=0), dataset=data)
     assert metrics["methods"][0]["crps"] is None
     assert metrics["methods"][0]["pinball"]["0.5"]["ci"] == [None, None]
+
+
+def _hand_pinball(a: np.ndarray, q: np.ndarray, alpha: float) -> float:
+    """The mean pinball loss of one level, written out independently of tailq.metrics."""
+    d = a - q
+    return float(np.mean(np.maximum(alpha * d, (alpha - 1) * d)))
+
+
+class LonConditioned(torch.nn.Module):
+    """A stand-in 2d model whose lateral quantile is ``a_lon + 0.3 z_alpha``: only right when
+    scoring conditions it on the true longitudinal action."""
+
+    kind = "cond"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("anchor", torch.zeros((), dtype=torch.float64))  # score in float64
+
+    def quantiles(self, s, alphas, a_cond=None):
+        if a_cond is None:
+            raise ValueError("a 2d model needs a_cond")
+        z = 0.3 * torch.special.ndtri(alphas)[None, :]  # (1, L)
+        lon = (0.35 + z).expand(len(s), -1)
+        lat = a_cond[:, :1] + z
+        return torch.stack([lon, lat], dim=-1)  # (N, L, 2)
+
+
+def test_lateral_is_scored_conditional_on_the_true_longitudinal_action(tmp_path):
+    path = make_prepared(tmp_path, feature_set="2d", vehicles=40, rows=25)
+    prepared = _prepared(path)
+    settings = Settings(bootstrap_n=0, crps_grid=9, batch_rows=333)  # several batches
+    (entry,), _, _ = score_dataset(prepared, [Method("cond", LonConditioned())], settings, None)
+    test = pd.read_parquet(path / "test.parquet")
+    lon, lat = test["a_lon"].to_numpy(), test["a_lat"].to_numpy()
+    for alpha in settings.levels:
+        key, z = f"{alpha:g}", 0.3 * float(norm_ppf(alpha))
+        want_lat = _hand_pinball(lat, lon + z, alpha)
+        want_lon = _hand_pinball(lon, np.full_like(lon, 0.35 + z), alpha)
+        assert entry["pinball_per_dim"]["a_lat"][key]["value"] == pytest.approx(want_lat,
+                                                                                 rel=1e-9), key
+        assert entry["pinball_per_dim"]["a_lon"][key]["value"] == pytest.approx(want_lon,
+                                                                                 rel=1e-9), key
+        # Guard the test itself: conditioning on zeros instead scores apart by far more than
+        # the tolerance above (by ~4% in the tails, where the quantile sits below most rows).
+        unconditioned = _hand_pinball(lat, np.full_like(lat, z), alpha)
+        assert abs(unconditioned - want_lat) > 0.01 * want_lat, key
+
+
+class CrossesOnKnownRows(torch.nn.Module):
+    """A stand-in 2d model whose quantiles are exact except on two known row sets: where
+    ``thw > 1.8`` the lateral quantiles decrease across all levels, and where ``dhw < 15`` the
+    longitudinal 0.999 quantile dips below the 0.99 one (a single adjacent crossing)."""
+
+    kind = "crossing"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("anchor", torch.zeros((), dtype=torch.float64))
+
+    def quantiles(self, s, alphas, a_cond=None):
+        mu, sigma = (torch.as_tensor(x) for x in _truth(s.numpy()))
+        z = torch.special.ndtri(alphas)[None, :]  # (1, L)
+        lon = mu + sigma * z
+        lat = torch.where(s[:, 1:2] > 1.8, mu - sigma * z, mu + sigma * z)
+        top = torch.isclose(alphas, torch.tensor(0.999, dtype=alphas.dtype))[None, :]
+        lon = torch.where(top & (s[:, 0:1] < 15.0), lon - 10.0, lon)
+        return torch.stack([lon, lat], dim=-1)
+
+
+def test_crossing_rate_counts_rows_crossing_in_any_dimension(tmp_path):
+    path = make_prepared(tmp_path, feature_set="2d", vehicles=40, rows=25)
+    settings = Settings(bootstrap_n=0, crps_grid=9, batch_rows=256)
+    methods = [Method("crossing", CrossesOnKnownRows()), Method("exact", GaussianModel(d=2))]
+    (crossing, exact), _, _ = score_dataset(_prepared(path), methods, settings, None)
+    test = pd.read_parquet(path / "test.parquet")
+    lat_rows, lon_rows = (test["thw"] > 1.8).to_numpy(), (test["dhw"] < 15.0).to_numpy()
+    want = float(np.mean(lat_rows | lon_rows))
+    # Both sets are sizeable and overlap only in part, so the OR over dims is what is counted.
+    assert 0.2 < lat_rows.mean() < 0.6 and 0.05 < lon_rows.mean() < 0.3
+    assert (lat_rows & ~lon_rows).any() and (lon_rows & ~lat_rows).any()
+    assert crossing["crossing_rate"] == pytest.approx(want, abs=1e-12)
+    assert exact["crossing_rate"] == 0.0

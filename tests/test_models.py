@@ -23,7 +23,7 @@ from tailq.models.aqf import sample_alphas
 from tailq.models.flow import AutoregressiveFlow
 from tailq.models.transforms import NLSQ, TRANSFORMERS, Affine
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 4x64 MLPs gain nothing from a second thread, and lose under load
 
 ALPHAS = [0.001, 0.05, 0.25, 0.5, 0.75, 0.95, 0.999]
 SMALL = {"hidden": 16, "depth": 2}
@@ -330,3 +330,100 @@ def test_fit_recovers_known_quantiles(case: str):
     # The conditional spread ranges over [0.5, ~2]; the marginal quantiles miss by ~0.8.
     assert error.mean(0).max() < 0.2, error.mean(0)
     assert math.isfinite(model.loss(s, a).item())
+
+
+# Tail fits -------------------------------------------------------------------------------------
+# The fits above check 0.05 / 0.5 / 0.95 only, where almost any loss does; the paper's claims are
+# about 0.001 and 0.999. Laplace noise has heavier tails than the flows' Gaussian base, so a model
+# whose training neglects the tails extrapolates its centre and misses them by > 1 scale unit.
+
+TAIL_LEVELS = (0.001, 0.999)
+
+
+def laplace_draw(n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """a ~ s0 + b(s) Laplace(0, 1) with scale b(s) = 0.5 + 0.5 |s1|: a known tail at any level."""
+    s = torch.randn(n, 5, generator=generator)
+    # Exp(1) - Exp(1) is Laplace(0, 1); -log1p(-u) stays finite for u in [0, 1).
+    e = -torch.log1p(-torch.rand(2, n, generator=generator))
+    return s, (s[:, 0] + (0.5 + 0.5 * s[:, 1].abs()) * (e[0] - e[1]))[:, None]
+
+
+def laplace_ppf(alpha: float) -> float:
+    return math.log(2 * alpha) if alpha < 0.5 else -math.log(2 * (1 - alpha))
+
+
+def laplace_cdf(x: torch.Tensor) -> torch.Tensor:
+    return torch.where(x < 0, 0.5 * torch.exp(x.clamp(max=0)), 1 - 0.5 * torch.exp(-x.clamp(min=0)))
+
+
+@pytest.fixture
+def one_thread():
+    # Reductions split across threads round differently: one thread makes the fit the same on
+    # every machine, so its tolerance is judged once.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def fit_tail_model(kind: str, hparams: dict, steps: int, lr: float, batch: int,
+                   rows: int = 50_000) -> QuantileModel:
+    """Train on a fixed set of ``rows`` Laplace draws (as from a prepared split), in epochs."""
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    s, a = laplace_draw(rows, g)
+    model = build_model(kind, 5, 1, Normalizer.from_data(s, a), **hparams)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
+    perm, pos = torch.randperm(rows, generator=g), 0
+    for _ in range(steps):
+        if pos + batch > rows:
+            perm, pos = torch.randperm(rows, generator=g), 0
+        idx = perm[pos:pos + batch]
+        pos += batch
+        loss = model.loss(s[idx], a[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+    return model.eval()
+
+
+def tail_errors(model: QuantileModel) -> dict[float, tuple[float, float]]:
+    """Per tail level: the mean |error| of the quantile in units of the local scale b(s), and the
+    true probability mass below the predicted quantile (exact, from the Laplace CDF)."""
+    s = torch.randn(4000, 5, generator=torch.Generator().manual_seed(1)).clamp(-1.5, 1.5)
+    b = 0.5 + 0.5 * s[:, 1].abs()
+    out = {}
+    with torch.no_grad():
+        q = model.quantiles(s, list(TAIL_LEVELS))[..., 0]  # (N, 2)
+    for i, alpha in enumerate(TAIL_LEVELS):
+        z = (q[:, i] - s[:, 0]) / b  # the predicted quantile in noise units
+        out[alpha] = ((z - laplace_ppf(alpha)).abs().mean().item(), laplace_cdf(z).mean().item())
+    return out
+
+
+def assert_tails(errors: dict[float, tuple[float, float]], max_error: float) -> None:
+    for alpha, (error, mass) in errors.items():
+        tail = min(mass, 1 - mass)  # the mass beyond the predicted quantile, ideally 0.001
+        assert error < max_error, (alpha, errors)
+        assert 0.4e-3 < tail < 2.5e-3, (alpha, errors)
+
+
+def test_qr_fits_the_tail_levels(one_thread):
+    # Independent QR estimates each level directly: its error is sampling noise (~50 draws lie
+    # beyond a 0.001 quantile of 50k rows), 0.5-0.9 b over seeds; a level trained at 0.01 misses
+    # by 2.3 b and leaves 10x the mass beyond it.
+    model = fit_tail_model("qr", {**SMALL, "levels": [0.001, 0.5, 0.999]}, steps=1500, lr=1e-2,
+                           batch=4096)
+    assert_tails(tail_errors(model), max_error=1.2)
+
+
+def test_aqf_defaults_fit_the_tail_levels(one_thread):
+    # The default AQF (nlsq, logit alpha sampling) lands 0.4-0.6 b short of the Laplace tail
+    # over seeds (tail mass 1.5-1.8e-3); uniform or stratified sampling lands 1.2-1.5 b short
+    # (3.6-4.7e-3): a flow sees the far tail only through the levels its loss samples there.
+    model = fit_tail_model("aqf", {**FIT_FLOW, "transformer": "nlsq"}, steps=1500, lr=5e-3,
+                           batch=1024)
+    assert model.hparams["alpha_sampling"] == "logit"  # the default under test
+    assert_tails(tail_errors(model), max_error=0.85)

@@ -92,7 +92,8 @@ def test_interrupted_prepare_leaves_nothing(tmp_path: Path, monkeypatch):
 
 def test_manifest(tiny_prepared):
     m = tiny_prepared.manifest
-    assert m["schema_version"] == 1 and m["tailq_version"] and "git_sha" in m
+    assert m["schema_version"] == 2 and m["tailq_version"] and "git_sha" in m
+    assert set(m["outputs"]) == {"train.parquet", "val.parquet", "test.parquet"}
     assert [f["name"] for f in m["features"]] == list(FEATURE_SETS["1d"])
     assert {f["path"] for f in m["source"]["files"]} >= {"01_tracks.csv", "01_tracksMeta.csv",
                                                          "01_recordingMeta.csv"}
