@@ -636,3 +636,24 @@ def test_outputs_follow_the_umask(tmp_path: Path, capsys):
         assert path.stat().st_mode & 0o777 == 0o755, path
     for path in [*(tmp_path / "syn").iterdir(), *dataset.iterdir()]:
         assert path.stat().st_mode & 0o777 == 0o644, path
+
+
+@pytest.mark.parametrize("damage", ["truncate", "swap"])
+def test_prepare_rebuilds_a_corrupt_dataset(tmp_path: Path, capsys, damage):
+    from tailq.data.dataset import load_prepared
+
+    args = ["prepare", *TINY_DATA, "progress=false", f"paths.root={tmp_path}"]
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    dataset = Path(out.strip().splitlines()[-1].removeprefix("output: "))
+    pristine = (dataset / "train.parquet").read_bytes()
+    if damage == "truncate":
+        os.truncate(dataset / "train.parquet", 3000)
+    else:
+        shutil.copy(dataset / "val.parquet", dataset / "train.parquet")
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    assert "train.parquet" in err and "rebuilding it" in err
+    assert (dataset / "train.parquet").read_bytes() == pristine
+    load_prepared(dataset, verify="full")
+    assert [p.name for p in dataset.parent.iterdir()] == [dataset.name]  # nothing left aside
