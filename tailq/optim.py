@@ -69,6 +69,7 @@ class LevelAdam(torch.optim.Optimizer):
         for group in self.param_groups:
             beta1, beta2 = group["betas"]
             active = torch.tensor(group["active"])  # (L,)
+            every = bool(active.all())
             lr = torch.tensor(group["level_lr"], dtype=torch.float64)  # (L,)
             for p in group["params"]:
                 if p.grad is None:
@@ -88,11 +89,19 @@ class LevelAdam(torch.optim.Optimizer):
                 grad = p.grad if group["weight_decay"] == 0 else p.grad.add(
                     p, alpha=group["weight_decay"])
                 m, v = state["exp_avg"], state["exp_avg_sq"]
-                m.copy_(torch.where(on, m.lerp(grad, 1 - beta1), m))
-                v.copy_(torch.where(on, v * beta2 + (1 - beta2) * grad * grad, v))
-                denom = v.sqrt() / bias2_sqrt.clamp_min(1e-300).to(p).view(view) + group["eps"]
-                # where, not a product: a never-stepped level's 0/0 must not leak in
-                p.copy_(torch.where(on, p - step_size.to(p).view(view) * m / denom, p))
+                if every:  # in place, as Adam does
+                    m.lerp_(grad, 1 - beta1)
+                    v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+                else:
+                    m.copy_(torch.where(on, m.lerp(grad, 1 - beta1), m))
+                    v.copy_(torch.where(on, v * beta2 + (1 - beta2) * grad * grad, v))
+                denom = v.sqrt().div_(bias2_sqrt.clamp_min(1e-300).to(p).view(view))
+                denom.add_(group["eps"])
+                update = m * step_size.to(p).view(view) / denom
+                if every:
+                    p.sub_(update)
+                else:  # where, not a product: a never-stepped level's 0/0 must not leak in
+                    p.copy_(torch.where(on, p - update, p))
 
 
 class LevelPlateau:
