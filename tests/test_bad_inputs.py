@@ -548,6 +548,7 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, built: Built
 
 def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path: Path, built: Built):
     proc = _cli(["train", f"dataset={built.dataset}", "model=aqf", "trainer.epochs=500",
+                 "trainer.patience=500",
                  "trainer.batch_size=16", "progress=true", f"paths.root={tmp_path}"], tmp_path)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not list(tmp_path.glob("train/*/last.pt")):
