@@ -17,13 +17,13 @@ dataset=$out
 echo "== 2/4 train: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq, QR-noncrossing"\
   "($epochs epochs; Hydra sweeps through the joblib launcher, 2 jobs at a time)"
 # A failed job fails its sweep (exit 2), and set -e stops the demo there.
-train=(train dataset="$dataset" paths.root="$root" trainer.epochs="$epochs" progress=false)
-parallel=(-m hydra/launcher=local hydra.launcher.n_jobs=2)
-step "${train[@]}" "${parallel[@]}" model=anf,aqf coupling=affine,nlsq
+settings=(dataset="$dataset" paths.root="$root" trainer.epochs="$epochs" progress=false)
+sweep=(train -m hydra/launcher=local hydra.launcher.n_jobs=2 "${settings[@]}")
+step "${sweep[@]}" model=anf,aqf coupling=affine,nlsq
 flows=$out
-step "${train[@]}" "${parallel[@]}" model=qr,dgp
+step "${sweep[@]}" model=qr,dgp
 baselines=$out
-step "${train[@]}" model=qr model.hparams.noncrossing=true
+step train "${settings[@]}" model=qr model.hparams.noncrossing=true
 noncrossing=$out
 runs="$flows,$baselines,$noncrossing"
 
