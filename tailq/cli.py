@@ -78,12 +78,28 @@ def _task(name: str):
     return task
 
 
+def _check_flags(name: str, rest: list[str]) -> None:
+    """Hydra's flags parsed up front, so that a misplaced or unknown flag is one line (argparse
+    would print its whole usage)."""
+    from hydra._internal.utils import get_args_parser
+
+    parser = get_args_parser()
+
+    def fail(message: str) -> None:
+        raise TailqError(f"{message} (flags such as -m go before the overrides:"
+                         f" tailq {name} -m key=a,b; see tailq {name} --help)")
+
+    parser.error = fail  # type: ignore[method-assign]
+    parser.parse_args(rest)
+
+
 def _hydra(name: str, rest: list[str]) -> int:
     import hydra
 
     from tailq import config, sweep
 
     config.register()
+    _check_flags(name, rest)
     # Hydra's own error printing is several lines and exit 1: let its errors reach this
     # function, which prints one line and exits 2.
     os.environ["HYDRA_FULL_ERROR"] = "1"

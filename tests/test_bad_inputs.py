@@ -213,6 +213,8 @@ for args, needle in [
                                                    "nonsense"),
     (["synth"], "out"), (["evaluate"], "run"), (["rollout"], "run"),
     (["report"], "runs"), (["train", "trainer=fast"], "trainer/fast"),
+    (["train", "trainer.epochs=1", "-m", "model=qr,dgp"], "go before the overrides"),
+    (["train", "--bogus"], "unrecognized arguments: --bogus"),
 ]:
     args_case("hydra-" + "-".join(args), args, needle)
 
