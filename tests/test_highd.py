@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
+import re
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import EDGE, run_cli
+from conftest import EDGE, TINY, run_cli
 
-from tailq.data.highd import TRACKS_COLUMNS, read_recording
+from tailq.data.highd import (
+    PLAUSIBLE,
+    TRACKS_COLUMNS,
+    Recording,
+    find_recordings,
+    read_recording,
+    recording_files,
+)
 from tailq.data.lanes import lane_id_from_y, lanes_left_right
 from tailq.data.samples import SampleFilters, recording_samples
 from tailq.errors import InputError
@@ -85,7 +94,8 @@ def test_dhw_fitting_neither_warns(edge_copy: Path, tmp_path: Path):
     tracks.loc[tracks.precedingId != 0, "dhw"] *= 1.5
     tracks.to_csv(edge_copy / "01_tracks.csv", index=False)
     proc = run_cli("prepare", "data=highd", f"data.root={edge_copy}", f"paths.root={tmp_path}/o",
-                   "data.stride=1", "data.min_follow_s=0.5", "split.fractions.test=0", cwd=tmp_path)
+                   "data.stride=1", "data.min_follow_s=0.5", "split.fractions.val=0.3",
+                   "split.fractions.test=0", cwd=tmp_path)
     assert "warning" in proc.stderr and "neither" in proc.stderr
 
 
@@ -220,3 +230,292 @@ def test_error_in_a_worker_process_is_reported(edge_copy: Path, tmp_path: Path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "02_tracks.csv" in proc.stderr and where in proc.stderr and what in proc.stderr
     assert not (out / "prepared").exists() or not any((out / "prepared").iterdir())
+
+
+# Hostile-input battery: each case names the file, the column and the row as a user counts it.
+
+
+def _set_cell(path: Path, line: int, column: str, value: str) -> None:
+    """Write ``value`` as written into ``column`` of line ``line`` (0 = header)."""
+    lines = path.read_text().splitlines(keepends=True)
+    col = lines[0].rstrip("\r\n").split(",").index(column)
+    end = lines[line][len(lines[line].rstrip("\r\n")):]
+    cells = lines[line].rstrip("\r\n").split(",")
+    cells[col] = value
+    lines[line] = ",".join(cells) + end
+    path.write_text("".join(lines))
+
+
+def _self_leader(d):
+    path = d / "01_tracks.csv"
+    k = _tracks_row(path, 1, 10)
+    _set_cell(path, k, "precedingId", "1")
+    return f"column precedingId, row {k}", "vehicle 1 is its own precedingId"
+
+
+def _frames_below_one(d):
+    path = d / "01_tracks.csv"
+    tracks = pd.read_csv(path)
+    tracks["frame"] -= 5  # a track starting at frame -4, which highD never has
+    tracks.to_csv(path, index=False)
+    return "01_tracks.csv: column frame, row 1", "value '-4' outside the plausible range [1, "
+
+
+def _leader_track_ended(d):
+    tracks = pd.read_csv(d / "01_tracks.csv")
+    meta = pd.read_csv(d / "01_tracksMeta.csv")
+    tracks = tracks[~((tracks.id == 2) & (tracks.frame > 90))]  # vehicle 1 still follows it
+    meta.loc[meta.id == 2, ["finalFrame", "numFrames"]] = 90
+    tracks.to_csv(d / "01_tracks.csv", index=False)
+    meta.to_csv(d / "01_tracksMeta.csv", index=False)
+    k = _tracks_row(d / "01_tracks.csv", 1, 91)
+    return f"column precedingId, row {k}", "precedingId 2 is not present in frame 91"
+
+
+def _duplicate_header_column(d):
+    path = d / "01_tracks.csv"
+    lines = path.read_text().splitlines()
+    lines = [lines[0] + ",x"] + [line + ",0.0" for line in lines[1:]]
+    path.write_text("\n".join(lines) + "\n")
+    return "01_tracks.csv: column x", "column appears 2 times in the header"
+
+
+def _two_recording_meta_rows(d):
+    path = d / "01_recordingMeta.csv"
+    text = path.read_text()
+    path.write_text(text + text.splitlines(keepends=True)[1])
+    return "01_recordingMeta.csv: row 2", "expected exactly one data row, found 2"
+
+
+def _lane_of_the_other_direction(d):
+    path = d / "01_tracks.csv"
+    k = _tracks_row(path, 1, 30)  # direction 1, lane 3; lane 5 is a lower (direction 2) lane
+    _set_cell(path, k, "laneId", "5")
+    return f"01_tracks.csv: column laneId, row {k}", "laneId 5 contradicts drivingDirection 1"
+
+
+def _direction_of_the_other_lanes(d):
+    _set_cell(d / "01_tracksMeta.csv", 2, "drivingDirection", "2")  # vehicle 2 is in lane 3
+    return ("01_tracksMeta.csv: column drivingDirection, row 2",
+            "drivingDirection 2 of vehicle 2 contradicts all its laneIds")
+
+
+def _blank_line_then_nan(d):
+    path = d / "01_tracks.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    lines.insert(3, "\n")  # row 3 is blank, the old row 5 is now row 6
+    path.write_text("".join(lines))
+    _set_cell(path, 6, "y", "nan")
+    return "column y, row 6", "NaN"
+
+
+def _blank_line_then_text(d):
+    path = d / "01_tracks.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    lines.insert(2, "\r\n")
+    path.write_text("".join(lines))
+    _set_cell(path, 7, "dhw", "abc")
+    return "column dhw, row 7", "non-numeric value 'abc'"
+
+
+def _blank_lines_then_short_row(d):
+    path = d / "01_tracks.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    lines[9] = ",".join(lines[9].split(",")[:10]) + "\n"
+    lines[4:4] = ["\n", "\n"]
+    path.write_text("".join(lines))
+    return "row 11", "expected 25 fields, found 10"
+
+
+def _blank_line_then_gap(d):
+    where, what = _frame_gap(d)
+    path = d / "01_tracks.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    k = _tracks_row(path, 3, 51)
+    lines.insert(1, "\n")
+    path.write_text("".join(lines))
+    return f"{where}, row {k + 1}", what
+
+
+def _huge_id(d):
+    _set_cell(d / "01_tracks.csv", 1, "id", "1e19")
+    return ("01_tracks.csv: column id, row 1",
+            "value '1e19' outside the plausible range [1, 2147483647]")
+
+
+def _id_beyond_int64(d):
+    _set_cell(d / "01_tracksMeta.csv", 3, "id", "9223372036854775808")
+    return "column id, row 3", "value '9223372036854775808' outside"
+
+
+def _fractional_id(d):
+    _set_cell(d / "01_tracks.csv", 4, "followingId", "1.5")
+    return "column followingId, row 4", "expected an integer, got '1.5'"
+
+
+HOSTILE = [_self_leader, _frames_below_one, _leader_track_ended, _duplicate_header_column,
+           _two_recording_meta_rows, _lane_of_the_other_direction, _direction_of_the_other_lanes,
+           _blank_line_then_nan, _blank_line_then_text, _blank_lines_then_short_row,
+           _blank_line_then_gap, _huge_id, _id_beyond_int64, _fractional_id]
+
+
+@pytest.mark.parametrize("break_it", HOSTILE, ids=lambda f: f.__name__.strip("_"))
+def test_hostile_input_is_reported(break_it, edge_copy: Path):
+    where, what = break_it(edge_copy)
+    with pytest.raises(InputError) as err:
+        read_recording(edge_copy, 1)
+    assert where in str(err.value) and what in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("column", ["id", "frame", "precedingId", "followingId", "laneId",
+                                    "leftAlongsideId"])
+@pytest.mark.parametrize("value", ["1e19", "9223372036854775808", "-1"])
+def test_out_of_range_integers_name_the_value_as_written(column, value, edge_copy: Path):
+    if value == "-1" and column in ("id", "frame"):
+        value = "0"  # ids and frames start at 1
+    _set_cell(edge_copy / "01_tracks.csv", 7, column, value)
+    with pytest.raises(InputError) as err:
+        read_recording(edge_copy, 1)
+    assert f"column {column}, row 7" in str(err.value) and repr(value) in str(err.value)
+    assert "-9223372036854775808" not in str(err.value)
+
+
+PLAUSIBILITY = [  # (file, line, column, value)
+    ("tracks", 3, "xAcceleration", "1e300"), ("tracks", 3, "yAcceleration", "-50.5"),
+    ("tracks", 4, "xVelocity", "101"), ("tracks", 4, "yVelocity", "-1e3"),
+    ("tracks", 5, "precedingXVelocity", "120"), ("tracks", 6, "x", "1e6"),
+    ("tracks", 6, "y", "-2e5"), ("tracks", 7, "width", "-4.5"), ("tracks", 7, "height", "0"),
+    ("tracks", 8, "width", "51"), ("tracks", 8, "dhw", "2e6"), ("tracks", 9, "thw", "-1e7"),
+    ("tracks", 9, "frontSightDistance", "1e9"), ("tracks", 9, "backSightDistance", "-1e7"),
+    ("tracksMeta", 2, "width", "0"), ("tracksMeta", 3, "height", "-2"),
+    ("tracksMeta", 1, "width", "1e300"), ("recordingMeta", 1, "frameRate", "0"),
+    ("recordingMeta", 1, "frameRate", "2000"),
+]
+
+
+@pytest.mark.parametrize(("kind", "line", "column", "value"), PLAUSIBILITY,
+                         ids=[f"{c}={v}" for _, _, c, v in PLAUSIBILITY])
+def test_implausible_value_is_reported(kind, line, column, value, edge_copy: Path):
+    _set_cell(edge_copy / f"01_{kind}.csv", line, column, value)
+    with pytest.raises(InputError) as err:
+        read_recording(edge_copy, 1)
+    assert str(err.value) == (f"{edge_copy / f'01_{kind}.csv'}: column {column}, row {line}:"
+                              f" value {value!r} outside the plausible range {PLAUSIBLE[column]}")
+
+
+@pytest.mark.parametrize("markings", ["1;5;2e4", "nan;5;9", "1;inf"])
+def test_implausible_lane_marking_is_reported(markings, edge_copy: Path):
+    _set_cell(edge_copy / "01_recordingMeta.csv", 1, "upperLaneMarkings", markings)
+    with pytest.raises(InputError) as err:
+        read_recording(edge_copy, 1)
+    assert "column upperLaneMarkings, row 1: lane marking" in str(err.value)
+    assert "outside the plausible range [-10000, 10000] m" in str(err.value)
+
+
+def test_sentinels_and_large_ttc_are_legal(edge_copy: Path):
+    # ttc = dhw / speed difference is huge near equal speeds and tailq never reads it: finite is
+    # enough. The edge recording also holds highD's 0 (no leader) and negative (opening) ttc.
+    path = edge_copy / "01_tracks.csv"
+    _set_cell(path, _tracks_row(path, 1, 20), "ttc", "-3.5e7")
+    rec = read_recording(edge_copy, 1)
+    assert (rec.tracks.ttc == 0).any() and rec.tracks.ttc.min() == -3.5e7
+
+
+def test_largest_ids_are_accepted(edge_copy: Path):
+    big = 2**31 - 1  # ID_MAX: (id, frame) pairs stay exact and collision-free
+    tracks = pd.read_csv(edge_copy / "01_tracks.csv")
+    meta = pd.read_csv(edge_copy / "01_tracksMeta.csv")
+    for col in ("id", "precedingId", "followingId"):
+        tracks.loc[tracks[col] == 2, col] = big
+    meta.loc[meta.id == 2, "id"] = big
+    tracks.to_csv(edge_copy / "01_tracks.csv", index=False)
+    meta.to_csv(edge_copy / "01_tracksMeta.csv", index=False)
+    rec = read_recording(edge_copy, 1)
+    assert set(rec.tracks.id) == {1, 3, 4, big} and (rec.tracks.precedingId == big).sum() == 100
+
+
+def _frames_equal(a: Recording, b: Recording) -> None:
+    pd.testing.assert_frame_equal(a.tracks, b.tracks)
+    pd.testing.assert_frame_equal(a.tracks_meta, b.tracks_meta)
+    assert a.recording_meta == b.recording_meta
+
+
+def test_quoted_header_and_cells_are_accepted(edge_copy: Path):
+    _set_cell(edge_copy / "01_tracksMeta.csv", 1, "class", '"Car"')
+    _set_cell(edge_copy / "01_tracks.csv", 1, "x", '"300.0000"')
+    for kind in ("tracks", "tracksMeta", "recordingMeta"):
+        path = edge_copy / f"01_{kind}.csv"
+        lines = path.read_text().splitlines(keepends=True)
+        lines[0] = ",".join(f'"{h}"' for h in lines[0].rstrip("\n").split(",")) + "\n"
+        path.write_text("".join(lines))
+    _frames_equal(read_recording(edge_copy, 1), read_recording(EDGE, 1))
+
+
+def test_blank_lines_are_skipped(edge_copy: Path):
+    path = edge_copy / "01_tracks.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    lines[200:200] = ["\n", "\r\n"]
+    path.write_text("".join(lines) + "\n\n")
+    _frames_equal(read_recording(edge_copy, 1), read_recording(EDGE, 1))
+
+
+def test_file_names_keep_their_prefix(edge_copy: Path):
+    text = (edge_copy / "01_recordingMeta.csv").read_text().replace("\n1,25,", "\n2,25,", 1)
+    (edge_copy / "01_recordingMeta.csv").write_text(text)
+    for kind in ("tracks", "tracksMeta", "recordingMeta"):
+        (edge_copy / f"01_{kind}.csv").rename(edge_copy / f"002_{kind}.csv")
+    assert find_recordings(edge_copy) == [2]
+    assert {p.name for p in recording_files(edge_copy, 2).values()} == {
+        "002_tracks.csv", "002_tracksMeta.csv", "002_recordingMeta.csv"}
+    rec = read_recording(edge_copy, 2)
+    assert rec.id == 2 and [p.name for p in rec.files] == [
+        "002_tracks.csv", "002_tracksMeta.csv", "002_recordingMeta.csv"]
+    path = edge_copy / "002_tracks.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    del lines[_tracks_row(path, 3, 50)]
+    path.write_text("".join(lines))
+    with pytest.raises(InputError) as err:
+        read_recording(edge_copy, 2)
+    assert str(err.value).startswith(f"{path}: column frame")
+    (edge_copy / "002_tracksMeta.csv").unlink()
+    with pytest.raises(InputError, match="002_tracksMeta.csv: missing file"):
+        read_recording(edge_copy, 2)
+
+
+def test_two_files_for_one_recording_are_ambiguous(edge_copy: Path):
+    (edge_copy / "001_tracks.csv").write_bytes((edge_copy / "01_tracks.csv").read_bytes())
+    with pytest.raises(InputError, match="recording 1 has 2 tracks files: 001_tracks.csv,"
+                                         " 01_tracks.csv"):
+        read_recording(edge_copy, 1)
+
+
+def test_plausibility_table_is_documented():
+    doc = (Path(__file__).parents[1] / "docs" / "data.md").read_text()
+    table = doc.split("### Plausibility bounds", 1)[1].split("\n\n")[2]
+    documented = {}
+    for line in table.splitlines()[2:]:
+        columns, interval = line.split(" | ")[:2]
+        for column in re.findall(r"`(\w+)`", columns):
+            documented[column] = interval.strip("`")
+    assert documented == {column: str(bound) for column, bound in PLAUSIBLE.items()}
+
+
+@pytest.mark.parametrize("edit", ["delete", "duplicate", "shift"])
+def test_truth_rows_match_the_tracks(edit, tmp_path: Path):
+    root = tmp_path / "tiny"
+    shutil.copytree(TINY, root)
+    path = root / "01_truth.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    if edit == "delete":
+        del lines[30]
+        where, what = "01_truth.csv: no row for vehicle", "of 01_tracks.csv"
+    elif edit == "duplicate":
+        lines.insert(30, lines[30])
+        where, what = "01_truth.csv: column frame, row 31", "duplicate row: vehicle 4 in frame"
+    else:
+        lines[30] = lines[30].replace(",", ",9", 1)  # frame f -> 9f: not a tracks row
+        where, what = "01_truth.csv: column id, row 30", "no such row in 01_tracks.csv"
+    path.write_text("".join(lines))
+    with pytest.raises(InputError) as err:
+        read_recording(root, 1)
+    assert where in str(err.value) and what in str(err.value), str(err.value)
