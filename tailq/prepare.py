@@ -134,8 +134,7 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
 
     sources = []
     for rec_id in ids:
-        extra = [root / f"{rec_id:02d}_truth.csv"] if truth is not None else []
-        for path in [*recording_files(root, rec_id).values(), *extra]:
+        for path in recording_files(root, rec_id, with_truth=truth is not None).values():
             if not path.is_file():
                 raise TailqError(f"{path}: missing file of the recording's triple")
             sources.append({"path": path.name, "size": path.stat().st_size,

@@ -193,10 +193,11 @@ def _recording_paths(root: Path, rec_id: int) -> dict[str, Path]:
             for kind, names in found.items()}
 
 
-def recording_files(root: Path, rec_id: int) -> dict[str, Path]:
-    """Paths of the three files of recording ``rec_id`` under ``root``, as named on disk."""
+def recording_files(root: Path, rec_id: int, with_truth: bool = False) -> dict[str, Path]:
+    """Paths of the three files of recording ``rec_id`` under ``root``, as named on disk (and
+    of its known-truth sidecar ``truth`` with ``with_truth``)."""
     paths = _recording_paths(Path(root), int(rec_id))
-    return {kind: paths[kind] for kind in _FILE_KINDS}
+    return {kind: paths[kind] for kind in (*_FILE_KINDS, *(("truth",) if with_truth else ()))}
 
 
 def find_recordings(root: str | Path) -> list[int]:
