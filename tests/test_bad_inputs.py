@@ -549,19 +549,25 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, built: Built
 
 
 def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path: Path, built: Built):
-    proc = _cli(["train", f"dataset={built.dataset}", "model=aqf", "trainer.epochs=500",
-                 "trainer.patience=500",
-                 "trainer.batch_size=16", "progress=true", f"paths.root={tmp_path}"], tmp_path)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not list(tmp_path.glob("train/*/last.pt")):
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    # Files, not pipes: the exit code is the question, not whoever else holds the streams.
+    out_path, err_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    with open(out_path, "w") as out, open(err_path, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tailq", "train", f"dataset={built.dataset}", "model=aqf",
+             "trainer.epochs=500", "trainer.patience=500", "trainer.batch_size=16",
+             "progress=true", f"paths.root={tmp_path / 'out'}"],
+            cwd=tmp_path, stdout=out, stderr=err)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list(tmp_path.glob("out/train/*/last.pt")):
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    err = err_path.read_text()
+    assert proc.returncode == 130, err[-2000:]
     assert "Traceback" not in err
     error_lines = [line for line in err.splitlines() if line.startswith("error: ")]
     assert len(error_lines) == 1 and "resume=" in error_lines[0], err
-    run = next(tmp_path.glob("train/*"))
+    run = next(tmp_path.glob("out/train/*"))
     assert (run / "last.pt").is_file() and not list(run.glob(".*.tmp"))
 
 
