@@ -556,7 +556,9 @@ def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path: Path,
             [sys.executable, "-m", "tailq", "train", f"dataset={built.dataset}", "model=aqf",
              "trainer.epochs=500", "trainer.patience=500", "trainer.batch_size=16",
              "progress=true", f"paths.root={tmp_path / 'out'}"],
-            cwd=tmp_path, stdout=out, stderr=err)
+            cwd=tmp_path, stdout=out, stderr=err,
+            # a shell starts background jobs with SIGINT ignored, and children inherit that
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not list(tmp_path.glob("out/train/*/last.pt")):
             time.sleep(0.2)
