@@ -45,20 +45,19 @@ class PathsConfig:
     cache: str = "${paths.root}/cache"  # generated known-truth recordings
 
 
-def _filter_defaults() -> dict[str, Any]:
-    return {f.name: f.default for f in dataclasses.fields(SampleFilters)}
+_FILTER_DEFAULTS = {f.name: f.default for f in dataclasses.fields(SampleFilters)}
 
 
 def _bounded(name: str, check: Any) -> Any:
     """A filter field: its default from :class:`SampleFilters`, its range rule from here."""
-    return field(default=_filter_defaults()[name], metadata=rule(check))
+    return field(default=_FILTER_DEFAULTS[name], metadata=rule(check))
 
 
 @dataclass
 class FiltersConfig:
     """Sample extraction shared by every data source (see :class:`SampleFilters`)."""
 
-    classes: list[str] = field(default_factory=lambda: list(_filter_defaults()["classes"]))
+    classes: list[str] = field(default_factory=lambda: list(_FILTER_DEFAULTS["classes"]))
     min_follow_s: float = _bounded("min_follow_s", at_least(0))  # s
     thw_min: float = _bounded("thw_min", at_least(0))  # s
     thw_max: float = _bounded("thw_max", positive)  # s

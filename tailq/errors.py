@@ -50,7 +50,7 @@ def describe_os_error(err: OSError) -> str:
         >>> describe_os_error(FileNotFoundError(2, "No such file", "runs/x"))
         'runs/x: no such file or directory'
     """
-    where = err.filename or "a file"
+    where = err.filename or "writing an output"  # a write(), unlike open(), names no file
     if err.filename2:
         where = f"{err.filename} -> {err.filename2}"
     hint = {
