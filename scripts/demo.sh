@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$PWD/.venv/bin:$PATH"
 root=${TAILQ_DEMO_ROOT:-demo_outputs}
-epochs=${TAILQ_DEMO_EPOCHS:-20}
+epochs=${TAILQ_DEMO_EPOCHS:-}  # empty: the trainer default
 # Run a tailq subcommand, show its stdout, and keep the path of its last `output:` line in $out.
 step() { local log; log=$(tailq "$@"); printf '%s\n' "$log"; out=$(sed -n 's/^output: //p' <<< "$log" | tail -n 1); }
 
@@ -15,10 +15,11 @@ step prepare paths.root="$root"
 dataset=$out
 
 echo "== 2/4 train: experiment=table1: QR, DGP, ANF-affine, ANF-nlsq, AQF-affine, AQF-nlsq and"\
-  "QR-noncrossing ($epochs epochs; one Hydra sweep through the joblib launcher, 2 jobs at a time)"
+  "QR-noncrossing (${epochs:-the default} epochs; one Hydra sweep through the joblib launcher, 2"\
+  "jobs at a time)"
 # A failed job fails its sweep (exit 2), and set -e stops the demo there.
 step train -m experiment=table1 hydra/launcher=local hydra.launcher.n_jobs=2 dataset="$dataset" \
-  paths.root="$root" trainer.epochs="$epochs" progress=false
+  paths.root="$root" ${epochs:+trainer.epochs="$epochs"} progress=false
 sweep=$out
 
 echo "== 3/4 report: Table I with oracle ratios, calibration and figures"

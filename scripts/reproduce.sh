@@ -10,8 +10,9 @@ export PATH="$PWD/.venv/bin:$PATH"
 size=${SIZE:-smoke}
 root=${TAILQ_REPRODUCE_ROOT:-reproduce_outputs}
 case "$size" in
-  smoke) data_size=(data.recordings=2 data.duration=60); epochs=1; scenarios=5; duration=3 ;;
-  full) data_size=(); epochs=20; scenarios=50; duration=10 ;;
+  smoke) data_size=(data.recordings=2 data.duration=60); epochs=(trainer.epochs=1); scenarios=5
+         duration=3 ;;
+  full) data_size=(); epochs=(); scenarios=50; duration=10 ;;
   *) echo "error: SIZE=$size: use SIZE=smoke or SIZE=full" >&2; exit 2 ;;
 esac
 if [[ -n "${DATA_ROOT:-}" ]]; then
@@ -37,7 +38,7 @@ step() {
   printf '| %s | %d | `tailq %s` |\n' "$1" $((SECONDS - start)) "$*" >> "$notes"
 }
 common=(paths.root="$root" progress=false)
-sweep=(-m hydra/launcher=local hydra.launcher.n_jobs=2 trainer.epochs="$epochs" "${common[@]}")
+sweep=(-m hydra/launcher=local hydra.launcher.n_jobs=2 ${epochs[@]+"${epochs[@]}"} "${common[@]}")
 
 echo "== 1/4 prepare: 1D and 2D datasets"
 step prepare "${data[@]}" features=1d "${common[@]}"

@@ -91,17 +91,24 @@ class QuantilesConfig:
 
 @dataclass
 class TrainerConfig:
-    epochs: int = field(default=40, metadata=rule(at_least(1)))
-    batch_size: int = field(default=1024, metadata=rule(at_least(1)))
-    lr: float = field(default=1.0e-3, metadata=rule(positive))
-    # epochs without a better validation loss before the lr is multiplied by lr_factor
+    # onecycle at batch 4096 over 12 epochs: 1.4x (QR) to 14x (non-crossing QR) faster than the
+    # plateau schedule at batch 1024 over up to 40, at the same test pinball within seed noise
+    # (docs/models.md, Training)
+    epochs: int = field(default=12, metadata=rule(at_least(1)))
+    batch_size: int = field(default=4096, metadata=rule(at_least(1)))
+    lr: float = field(default=3.0e-3, metadata=rule(positive))
+    # onecycle: warm-up then cosine decay over `epochs` (per batch); plateau: lr x lr_factor
+    # after lr_patience epochs without a better validation loss
+    schedule: str = field(default="onecycle", metadata=rule(one_of("plateau", "onecycle")))
+    warmup: float = field(default=0.05, metadata=rule(between(0, 1, open_hi=True)))  # onecycle
     lr_patience: int = field(default=2, metadata=rule(at_least(0)))
     lr_factor: float = field(default=0.5, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
     weight_decay: float = field(default=0.0, metadata=rule(at_least(0)))
     # epochs without a better validation loss before stopping (per level for QR)
     patience: int = field(default=5, metadata=rule(at_least(1)))
     seed: int = 0
-    # torch intra-op threads: 4x64 MLPs gain nothing from 2 and lose under load
+    # torch intra-op threads: one per job, as sweeps run their jobs side by side (a lone QR run
+    # on 2 idle cores is 1.7x faster with 2)
     threads: int = field(default=1, metadata=rule(at_least(1)))
     eval_batch: int = field(default=65_536, metadata=rule(at_least(1)))  # rows per val pass
     # max gradient norm (not for independent QR, where it would couple the levels)

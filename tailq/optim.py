@@ -1,4 +1,4 @@
-"""Per-level optimisation of stacked networks: Adam and a plateau schedule of their own each."""
+"""Optimisers and schedules: per-level Adam for stacked networks, plateau and one-cycle decay."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["LevelAdam", "LevelPlateau"]
+__all__ = ["LevelAdam", "LevelPlateau", "OneCycle", "Plateau", "make_schedule"]
 
 
 class LevelAdam(torch.optim.Optimizer):
@@ -142,3 +142,128 @@ class LevelPlateau:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best, self.bad = list(state["best"]), list(state["bad"])
+
+
+def _rates(optimizer: torch.optim.Optimizer) -> list[float]:
+    """The learning rates a schedule scales: one per level of a :class:`LevelAdam`, else one per
+    parameter group."""
+    if isinstance(optimizer, LevelAdam):
+        return list(optimizer.level_lr)
+    return [float(g["lr"]) for g in optimizer.param_groups]
+
+
+def _set_rates(optimizer: torch.optim.Optimizer, rates: Sequence[float]) -> None:
+    if isinstance(optimizer, LevelAdam):
+        optimizer.level_lr[:] = [float(r) for r in rates]
+    else:
+        for group, rate in zip(optimizer.param_groups, rates, strict=True):
+            group["lr"] = float(rate)
+
+
+class OneCycle:
+    """Linear warm-up, then cosine decay of the learning rate over a fixed number of steps,
+    stepped once per batch.
+
+    The rate rises from ``start`` × lr to lr over the first ``warmup`` fraction of the steps,
+    then falls along a half cosine to ``final`` × lr at the last step. A large batch needs a
+    large rate to cover the same ground in fewer steps, and the warm-up keeps Adam's first,
+    badly estimated moments from throwing the network off; the decay to a small rate at the end
+    does what the plateau schedule's halvings do, without the epochs spent detecting plateaus.
+
+    Arguments:
+        optimizer: A :class:`torch.optim.Optimizer` or a :class:`LevelAdam` (all levels share
+            the schedule; each keeps its own Adam state and stopping).
+        total_steps: Batches in the whole training run.
+        warmup: Fraction of the steps spent warming up, in [0, 1).
+        start: Rate at the first step, as a fraction of lr.
+        final: Rate at the last step, as a fraction of lr.
+
+    Example:
+        >>> opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+        >>> cycle = OneCycle(opt, total_steps=5, warmup=0.25)
+        >>> rates = [opt.param_groups[0]["lr"]]
+        >>> for _ in range(4):
+        ...     cycle.step()
+        ...     rates.append(opt.param_groups[0]["lr"])
+        >>> [round(r, 2) for r in rates]
+        [0.04, 1.0, 0.75, 0.26, 0.01]
+    """
+
+    def __init__(self, optimizer: torch.optim.Optimizer, total_steps: int, warmup: float = 0.05,
+                 start: float = 0.04, final: float = 0.01) -> None:
+        self.optimizer, self.total_steps = optimizer, max(int(total_steps), 1)
+        self.warmup_steps = int(round(warmup * self.total_steps))
+        self.start, self.final = start, final
+        self.base = _rates(optimizer)
+        self.t = 0
+        self._apply()
+
+    def factor(self, t: int) -> float:
+        """The multiplier of lr at step ``t`` (0-based)."""
+        if t < self.warmup_steps:
+            return self.start + (1 - self.start) * t / self.warmup_steps
+        span = max(self.total_steps - 1 - self.warmup_steps, 1)
+        done = min((t - self.warmup_steps) / span, 1.0)
+        return self.final + (1 - self.final) * 0.5 * (1 + math.cos(math.pi * done))
+
+    def _apply(self) -> None:
+        f = self.factor(self.t)
+        _set_rates(self.optimizer, [f * b for b in self.base])
+
+    def step(self) -> None:
+        """After each optimiser step."""
+        self.t += 1
+        self._apply()
+
+    def epoch_end(self, losses: Sequence[float]) -> None:
+        """The rate follows the step count only."""
+
+    def rescale(self, ratio: float) -> None:
+        """Multiply the whole schedule's rates by ``ratio`` (a resumed run's new lr)."""
+        self.base = [b * ratio for b in self.base]
+        self._apply()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "base": list(self.base)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.t, self.base = int(state["t"]), [float(b) for b in state["base"]]
+        self._apply()
+
+
+class Plateau:
+    """The plateau schedule behind the same interface as :class:`OneCycle`: lr × ``factor``
+    after ``patience`` epochs without a better validation loss (per level for a
+    :class:`LevelAdam`, else on the summed loss)."""
+
+    def __init__(self, optimizer: torch.optim.Optimizer, factor: float, patience: int) -> None:
+        self.per_level = isinstance(optimizer, LevelAdam)
+        self.inner = (LevelPlateau(optimizer, factor, patience) if self.per_level else
+                      torch.optim.lr_scheduler.ReduceLROnPlateau(optimizer, factor=factor,
+                                                                 patience=patience))
+
+    def step(self) -> None:
+        """The rate changes between epochs only."""
+
+    def epoch_end(self, losses: Sequence[float]) -> None:
+        """After each validation pass, with the validation loss per level (or one loss)."""
+        self.inner.step(list(losses) if self.per_level else float(sum(losses)))
+
+    def rescale(self, ratio: float) -> None:
+        """Multiply the current rates by ``ratio`` (a resumed run's new lr)."""
+        _set_rates(self.inner.optimizer, [r * ratio for r in _rates(self.inner.optimizer)])
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.inner.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.inner.load_state_dict(state)
+
+
+def make_schedule(optimizer: torch.optim.Optimizer, tcfg: Any,
+                  steps_per_epoch: int) -> OneCycle | Plateau:
+    """The schedule ``trainer.schedule`` names (``onecycle`` or ``plateau``), with the
+    trainer config's settings."""
+    if tcfg.schedule == "onecycle":
+        return OneCycle(optimizer, int(tcfg.epochs) * steps_per_epoch, float(tcfg.warmup))
+    return Plateau(optimizer, float(tcfg.lr_factor), int(tcfg.lr_patience))

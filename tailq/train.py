@@ -27,7 +27,7 @@ from tailq.models import (
 )
 from tailq.models.base import pinball_loss
 from tailq.models.registry import model_class
-from tailq.optim import LevelAdam, LevelPlateau
+from tailq.optim import LevelAdam, make_schedule
 from tailq.progress import progress
 from tailq.runs import (
     atomic_write_bytes,
@@ -140,18 +140,16 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
     device = next(model.parameters()).device
     independent = model.independent_levels
     n_slots = len(model.fixed_levels) if independent else 1
-    # Pinball losses are not smooth: a constant step size stalls around the optimum, so the
-    # step is multiplied by lr_factor whenever validation stops improving for lr_patience
-    # epochs. Independent levels each get their own Adam state and schedule, on their own loss.
+    # Independent levels each get their own Adam state (and plateau schedule, on their own
+    # loss), so that a level trains as it would alone.
     if independent:
         optimizer = LevelAdam(model.parameters(), n_slots, lr=float(tcfg.lr),
                               weight_decay=float(tcfg.weight_decay))
-        scheduler = LevelPlateau(optimizer, float(tcfg.lr_factor), int(tcfg.lr_patience))
     else:
         optimizer = torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
                                      weight_decay=float(tcfg.weight_decay))
-        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            optimizer, factor=float(tcfg.lr_factor), patience=int(tcfg.lr_patience))
+    batch, epochs, patience = int(tcfg.batch_size), int(tcfg.epochs), int(tcfg.patience)
+    scheduler = make_schedule(optimizer, tcfg, math.ceil(len(s_train) / batch))
     order = torch.Generator().manual_seed(int(tcfg.seed) + 1)
     if resume_state is None:
         state: dict[str, Any] = {"epoch": 0, "history": [], "best_val": [math.inf] * n_slots,
@@ -168,7 +166,9 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                              f" ({str(err).splitlines()[0]}); start a new run") from None
         order.set_state(state["order_rng"])
         torch.set_rng_state(state["torch_rng"])
-    batch, epochs, patience = int(tcfg.batch_size), int(tcfg.epochs), int(tcfg.patience)
+        # the optimiser's state holds the rates it ran with; a new trainer.lr scales them
+        scheduler.rescale(float(tcfg.lr) / state.get("lr", float(tcfg.lr)))
+    state["lr"] = float(tcfg.lr)
 
     def freeze_stopped_levels() -> None:
         if independent:  # an early-stopped level needs no more compute, and must not drift
@@ -200,6 +200,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
                 if not independent:  # a global norm would couple independent levels
                     torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
                 optimizer.step()
+                scheduler.step()
                 total += float(loss.detach()) * len(idx)
                 seen += len(idx)
             model.eval()
@@ -207,7 +208,7 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
             if not torch.isfinite(val).all():
                 raise TailqError(f"non-finite validation loss at epoch {epoch};"
                                  f" {_after_divergence(run_dir, state['epoch'])}")
-            scheduler.step(val.tolist() if independent else float(val.sum()))
+            scheduler.epoch_end(val.tolist())
             improved = False
             for k in range(n_slots):
                 if state["bad_epochs"][k] >= patience:

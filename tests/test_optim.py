@@ -1,14 +1,16 @@
-"""Per-level optimisation of QR's stacked networks: each level trains as it would alone."""
+"""Optimisers and schedules: QR's stacked levels each train as they would alone; one-cycle."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
+import pytest
 import torch
 from conftest import compose
 
 from tailq.models import Normalizer, build_model, load_model
-from tailq.optim import LevelAdam, LevelPlateau
+from tailq.optim import LevelAdam, LevelPlateau, OneCycle
 from tailq.train import fit
 
 
@@ -70,12 +72,14 @@ def _qr(levels: list[float]) -> torch.nn.Module:
     return build_model("qr", 5, 1, norm, levels=levels, hidden=16, depth=2)
 
 
-def test_a_stacked_level_trains_as_it_would_alone(tmp_path: Path):
+@pytest.mark.parametrize("schedule", ["plateau", "onecycle"])
+def test_a_stacked_level_trains_as_it_would_alone(schedule: str, tmp_path: Path):
     """The tail level next to the median must follow its own schedule: with one schedule on
     the summed validation losses, the median's plateau would cut the tail's rate too."""
     train, val = _data(4000, 0), _data(1000, 1)
     tcfg = compose("train", ["trainer.epochs=12", "trainer.batch_size=256", "trainer.lr=3e-3",
-                             "trainer.lr_patience=0", "trainer.patience=50"]).trainer
+                             "trainer.lr_patience=0", "trainer.patience=50",
+                             f"trainer.schedule={schedule}"]).trainer
     torch.manual_seed(0)
     stacked = _qr([0.02, 0.5])
     alone = _qr([0.02])
@@ -89,3 +93,36 @@ def test_a_stacked_level_trains_as_it_would_alone(tmp_path: Path):
     want = load_model(tmp_path / "alone" / "model.pt").level_state(0)
     for name in want:
         assert torch.allclose(got[name], want[name], atol=1e-5), name
+
+
+def test_one_cycle_warms_up_then_decays_to_its_final_rate():
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=0.01)
+    cycle = OneCycle(opt, total_steps=101, warmup=0.1, start=0.04, final=0.01)
+    rates = [opt.param_groups[0]["lr"]]
+    for _ in range(100):
+        cycle.step()
+        rates.append(opt.param_groups[0]["lr"])
+    assert rates[0] == pytest.approx(4e-4) and max(rates) == pytest.approx(0.01)
+    assert rates.index(max(rates)) == 10  # the end of the warm-up
+    assert all(b > a for a, b in zip(rates[:10], rates[1:11], strict=True))  # rising
+    assert all(b < a for a, b in zip(rates[10:], rates[11:], strict=False))  # then falling
+    assert rates[-1] == pytest.approx(1e-4)
+    assert rates[55] == pytest.approx(0.01 * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi / 2))))
+
+
+def test_one_cycle_scales_every_level_and_resumes_where_it_stopped():
+    def make() -> tuple[LevelAdam, OneCycle]:
+        opt = LevelAdam([torch.nn.Parameter(torch.zeros(3, 1))], 3, lr=0.1)
+        return opt, OneCycle(opt, total_steps=20)
+
+    opt, cycle = make()
+    for _ in range(7):
+        cycle.step()
+    assert len(set(opt.level_lr)) == 1 and opt.level_lr[0] == pytest.approx(0.1 * cycle.factor(7))
+    opt2, cycle2 = make()
+    cycle2.load_state_dict(cycle.state_dict())
+    assert opt2.level_lr == opt.level_lr
+    cycle2.rescale(0.5)  # a resumed run with half the lr: the rest of the cycle at half
+    cycle2.step()
+    cycle.step()
+    assert opt2.level_lr[0] == pytest.approx(0.5 * opt.level_lr[0])

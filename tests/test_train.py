@@ -81,7 +81,8 @@ def test_nan_guard_keeps_last_good_checkpoint(tmp_path: Path, monkeypatch):
 
 
 def test_resume_reproduces_uninterrupted_run(tmp_path: Path):
-    common = [*TINY_DATA, *FAST[1:], "model=anf", "coupling=nlsq"]
+    # a plateau schedule does not depend on the epoch budget, so a run can also be extended
+    common = [*TINY_DATA, *FAST[1:], "model=anf", "coupling=nlsq", "trainer.schedule=plateau"]
     full = last_output(run_cli("train", *common, "trainer.epochs=4", f"paths.root={tmp_path / 'a'}",
                                cwd=tmp_path))
     part = last_output(run_cli("train", *common, "trainer.epochs=2", f"paths.root={tmp_path / 'b'}",
@@ -93,6 +94,42 @@ def test_resume_reproduces_uninterrupted_run(tmp_path: Path):
                                   pd.read_csv(part / "metrics.csv")[cols])
     summary = lambda d: json.loads((d / "summary.json").read_text())["val_pinball"]  # noqa: E731
     assert summary(full) == summary(part)
+
+
+@pytest.mark.parametrize("model", ["qr", "aqf"])
+def test_interrupted_one_cycle_run_resumes_to_the_same_numbers(model: str, tmp_path: Path,
+                                                                monkeypatch):
+    import tailq.train as train
+
+    common = [f"model={model}", "trainer.schedule=onecycle", "trainer.epochs=4"]
+    full = _train(tmp_path / "full", *common)
+    write_history, ended = train._write_history, []
+
+    def interrupt_after_epoch_2(run_dir, history):
+        write_history(run_dir, history)
+        ended.append(len(history))
+        if len(history) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "_write_history", interrupt_after_epoch_2)
+    with pytest.raises(TailqError, match="interrupted"):
+        _train(tmp_path / "part", *common)
+    (part,) = (tmp_path / "part" / "train").iterdir()
+    train_run(compose("train", [f"resume={part}", "progress=false"]))
+    assert ended == [1, 2, 3, 4]
+    pd.testing.assert_frame_equal(pd.read_csv(full / "metrics.csv").drop(columns="seconds"),
+                                  pd.read_csv(part / "metrics.csv").drop(columns="seconds"))
+
+
+@pytest.mark.parametrize("schedule", ["plateau", "onecycle"])
+def test_resume_with_a_lower_lr_scales_the_rates(schedule: str, tmp_path: Path):
+    run_dir = _train(tmp_path, "model=dgp", f"trainer.schedule={schedule}", "trainer.epochs=3")
+    before = torch.load(run_dir / "last.pt", weights_only=True)["optim"]["param_groups"][0]["lr"]
+    run_cli("train", f"resume={run_dir}", "trainer.epochs=4", "trainer.lr=1e-4", cwd=tmp_path)
+    state = torch.load(run_dir / "last.pt", weights_only=True)
+    after = state["optim"]["param_groups"][0]["lr"]
+    assert state["epoch"] == 4 and state["lr"] == 1e-4
+    assert after < 0.2 * before  # a tenth of the rate, give or take one epoch of schedule
 
 
 def test_cli_sweep_puts_runs_in_one_dir(tmp_path: Path):
