@@ -20,6 +20,7 @@ from tailq.data.synthetic.model import (
     oracle_quantile_lat,
     oracle_quantile_lon,
 )
+from tailq.data.synthetic.traffic import SIM_DEFAULTS
 from tailq.errors import TailqError
 
 ALPHAS = np.array([0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999])
@@ -143,8 +144,24 @@ def test_deterministic(out: Path, tmp_path: Path) -> None:
 
 
 def test_override_fraction_small(out: Path) -> None:
+    # scripted lane changes (about 1 % of rows) and lane-keeping corrections held for a fraction
+    # of a second each (about 3 %); collision-avoidance braking is rarer still
     truth = pd.concat([_load(out, r)[3] for r in (1, 2)])
-    assert truth.override.mean() < 0.02
+    assert truth.override.mean() < 0.06
+
+
+def test_steering_corrections_are_gentle_and_spread_over_time(tmp_path: Path) -> None:
+    """A driver's lane-keeping correction: lat_correct_accel (a few tenths of m/s^2) held for
+    several frames, not one frame of whatever acceleration reaches the return speed at once."""
+    generate(tmp_path, recordings=1, duration_s=60, seed=5, lane_change_share=0.0)
+    t, _, _, truth = _load(tmp_path, 1)
+    over = (truth.override == 1).to_numpy()
+    lat = t.yAcceleration.abs().to_numpy()  # m/s^2
+    held = over & np.isclose(lat, SIM_DEFAULTS["lat_correct_accel"], atol=0.006)
+    runs = _runs(held, t.id.to_numpy())
+    assert len(runs) > 20 and np.median(runs) >= 5
+    # the other overridden rows are collision-avoidance braking, with the model's lateral draw
+    assert np.quantile(lat[over], 0.99) <= SIM_DEFAULTS["lat_correct_accel"] + 0.006
 
 
 @pytest.mark.parametrize("kind", ["lon", "lat"])
@@ -198,21 +215,21 @@ def test_oracle_from_manifest() -> None:
 # generator before its split into a package. A change of any draw, its order or the arithmetic
 # fails here; if it is intended (or numpy changes a sampler), re-pin consciously.
 PINNED_HIGHD = {
-    "01_recordingMeta.csv": "f8f55bb0fed236492d6f766e9db3763560107ad384bc873dfa5f597e7d0df9de",
-    "01_tracks.csv": "4ed603b6c3bb107e5b309655b1d97a5f8783bb3efb261c233159a38e1ade35c3",
-    "01_tracksMeta.csv": "610122024ed0309645d9a41925a9b2fc72e982b6be50a3888dfd439720407774",
-    "01_truth.csv": "b5902431f4c0974a2d5872141366e6b377703515e93e1c9d559ad7314b65c059",
+    "01_recordingMeta.csv": "05acf24332a37203294ee09d23b4cae15c7f5ff6328fa399b2fcc619a586c8e9",
+    "01_tracks.csv": "3dc74379f2960b684e3ff02f90903cdd43fb9942fbadd6e4c036f3744d4eea49",
+    "01_tracksMeta.csv": "24a5ce76d129385105517c0785ec4acb0df70e5646fa77aec80472293f8cf9cb",
+    "01_truth.csv": "a8379817ecdc40ddf9a9abc539b83566831d8331fbe4ca0c1dc1992b5c365af5",
     "02_recordingMeta.csv": "2a30a53e456cbae46e93c56f6560b924dd373524378c480fc12e8ac58b8075f6",
-    "02_tracks.csv": "6d75848103a3695024386f8b8271fc3bd84a9280712c814a33ec775fddaec7f1",
+    "02_tracks.csv": "ce72fad50605988a96fcd0b672c628b8b5ed1e33dda1e71a41f99d7b2f76c6ae",
     "02_tracksMeta.csv": "82abe1cea40bb24e86a295d475104d87301f40f6b5341860851ec3c209d2946d",
-    "02_truth.csv": "f51b048b66d8d33af9cfc98d85bd0135d070b3be7606ada859d29a63d10e8866",
-    "truth.json": "0a3c1ff55731efd40adc45772dd537c267b8bdd49139d0416f078be15b990c11",
+    "02_truth.csv": "a162811a10866844c5a82fd40f6e2b8051287b5f0b96265310f026295dc64d05",
+    "truth.json": "ae95d127dc0a616f3a5d611285104a40d2220f4f7f10b047a906654612d6d26e",
 }
 # generate(out, recordings=1, duration_s=10, seed=0, frame_rate=10, format="ngsim")
 PINNED_NGSIM_10HZ = {
-    "01_trajectories.csv": "57fee5380ef58426ea4045cdbd490c187f025f4fd6b85511d0edc772f70e71c2",
-    "01_truth.csv": "64b08c1732dedcb32f1cf0a258ff57f081f9e8ad0966202e87966cc33ee0f203",
-    "truth.json": "1fe25476b0f17db3eaedb84109f6a002786ef5d133cd45158bd0065677bbe4c2",
+    "01_trajectories.csv": "1694ab2357f5748d43bf4f48af930116ddca92f7f2a13900ec7b8b845a52d7e5",
+    "01_truth.csv": "a6195e0888a05db9bcb5e0eb5e9ca1fc98e736a127c009988f67219b07b39c3a",
+    "truth.json": "7e3f92ecb4a419be8ec263e89d955305b5ee036eff80b38d53c9f222513f486f",
 }
 
 
@@ -259,7 +276,7 @@ def test_durations_keep_their_seconds_at_10_hz(tmp_path: Path) -> None:
     head = (t.precedingId == 0).to_numpy()
     held = np.r_[False, (acc[1:] == acc[:-1]) & (vid[1:] == vid[:-1])]
     braking = head & (acc != 0) & (held | np.r_[held[1:], False])
-    runs = _runs(braking, vid)
+    runs = _runs(braking, np.cumsum(~held))  # one run per held value: episodes may abut
     assert len(runs) > 10 and 2 * rate <= runs.max() <= 3 * rate
     assert 0.3 < len(runs) / ((head & ~braking).sum() / rate) < 0.7
 

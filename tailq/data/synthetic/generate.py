@@ -25,7 +25,7 @@ from tailq.errors import TailqError
 
 __all__ = ["VERSION", "FORMATS", "generate"]
 
-VERSION = 1
+VERSION = 2  # 2: lane-keeping corrections spread over time (issue 11)
 FORMATS = {"highd": HIGHD_DHW, "ngsim": NGSIM_DHW}  # format -> dhw_definition of its headway
 
 

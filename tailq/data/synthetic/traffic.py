@@ -24,8 +24,9 @@ SIM_DEFAULTS: dict[str, float] = {
     "lane_change_share": 0.05,  # cars with one scripted lane change
     "lane_change_s": 4.0,  # s, duration of the scripted manoeuvre
     "head_brake_rate": 0.05,  # 1/s, braking episodes of the vehicle at the front of a lane
-    "lat_offset_max": 0.4,  # m from the lane centre before a flagged steering correction
-    "lat_return_speed": 0.1,  # m/s toward the centre after a correction
+    "lat_offset_max": 0.4,  # m from the lane centre that starts a flagged steering correction
+    "lat_return_speed": 0.1,  # m/s toward the centre at which a correction ends
+    "lat_correct_accel": 0.3,  # m/s^2 of a correction: a human lane-keeping manoeuvre
     "gap_min": 1.0,  # m, collision-avoidance target gap
     "brake_required_max": 7.5,  # m/s^2, kinematic deceleration need that triggers an override
     "brake_max": 10.0,  # m/s^2, strongest override braking
@@ -99,6 +100,7 @@ class _Fleet:
     lc_at: np.ndarray  # m travelled at which it is due
     lc_amp: np.ndarray  # m/s^2, amplitude of its sine of lateral acceleration
     lc_k: np.ndarray  # int64, frame within the manoeuvre, -1 none
+    steer: np.ndarray  # float, direction of the steering correction under way (+1 left), 0 none
 
     @classmethod
     def empty(cls, cap: int) -> _Fleet:
@@ -110,7 +112,7 @@ class _Fleet:
             lsgn=np.ones(cap), front_off=np.zeros(cap), brake_left=np.zeros(cap, np.int64),
             brake_decel=np.zeros(cap), lc_pending=np.zeros(cap, bool),
             lc_left=np.zeros(cap, bool), lc_at=np.zeros(cap), lc_amp=np.zeros(cap),
-            lc_k=np.full(cap, -1, np.int64),
+            lc_k=np.full(cap, -1, np.int64), steer=np.zeros(cap),
         )
 
 
@@ -240,15 +242,26 @@ class _Traffic:
 
     def _lateral(self, scene: _Scene, a_lat: np.ndarray, override: np.ndarray) -> np.ndarray:
         """Image-y acceleration after steering corrections and scripted lane changes, which keep
-        the unmodelled lateral offset inside the lane; flags them in ``override``."""
+        the unmodelled lateral offset inside the lane; flags them in ``override``.
+
+        A vehicle drifting beyond ``lat_offset_max`` from its lane centre steers back at
+        ``lat_correct_accel`` until it moves toward the centre at ``lat_return_speed``: a few
+        tenths of m/s^2 over a fraction of a second, as a driver's correction is, not one frame
+        of whatever acceleration would reach that speed at once.
+        """
         f, dt, lc_n = self.fleet, self.dt, self.lc_n
         vlat = f.lsgn * f.vy  # m/s, positive to the left
         off = f.lsgn * (scene.yc - self.lanes.centre[scene.lane_c])  # m left of the lane centre
         in_lc = f.lc_k >= 0
-        drift = (f.alive & ~in_lc & (np.abs(off) > self.sim["lat_offset_max"])
+        drift = (f.alive & ~in_lc & (f.steer == 0) & (np.abs(off) > self.sim["lat_offset_max"])
                  & (off * vlat > 0))
-        a_lat = np.where(drift, (-np.sign(off) * self.sim["lat_return_speed"] - vlat) / dt, a_lat)
-        override |= drift
+        f.steer = np.where(drift, -np.sign(off), f.steer)
+        steering = f.alive & ~in_lc & (f.steer != 0)
+        accel = self.sim["lat_correct_accel"]
+        still_to_go = f.steer * self.sim["lat_return_speed"] - vlat  # m/s
+        a_lat = np.where(steering, np.clip(still_to_go / dt, -accel, accel), a_lat)
+        override |= steering
+        f.steer = np.where(steering & (np.abs(still_to_go) <= accel * dt), 0.0, f.steer)
         if in_lc.any():
             a_lat = np.where(in_lc, f.lc_amp * np.sin(2.0 * math.pi * f.lc_k / lc_n), a_lat)
             override |= in_lc
@@ -280,7 +293,7 @@ class _Traffic:
         duration = self.lc_n * self.dt  # s
         f.lc_amp[i] = side * dist * 2.0 * math.pi / duration**2  # m/s^2: one sine period moves dist
         f.lc_k[i] = 0
-        f.lc_pending[i] = False
+        f.lc_pending[i], f.steer[i] = False, 0.0  # the manoeuvre takes over the steering
 
     def _move(self, a: np.ndarray, ay: np.ndarray) -> None:
         """Constant acceleration over one frame; vehicles past the exit edge leave."""
@@ -326,7 +339,7 @@ class _Traffic:
         f.front_off[i] = nv.length if direction == 2 else 0.0
         f.xb[i] = self.road - nv.length if direction == 1 else 0.0
         f.yb[i] = self.lanes.centre[lid] - 0.5 * nv.width
-        f.travelled[i], f.brake_left[i], f.lc_k[i] = 0.0, 0, -1
+        f.travelled[i], f.brake_left[i], f.lc_k[i], f.steer[i] = 0.0, 0, -1, 0.0
         f.lc_pending[i], f.lc_at[i], f.lc_left[i] = nv.lc, nv.lc_at, nv.lc_left
         for key, value in (("length", nv.length), ("width", nv.width), ("truck", nv.truck),
                            ("direction", direction)):
