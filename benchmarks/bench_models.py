@@ -64,20 +64,22 @@ class Scorer:
         return validation_pinball(model, self.s, self.a, LEVELS).numpy()[:, 0]
 
 
-def _train(tmp: Path, dataset: Path, overrides: list[str], epochs: int, patience: int,
-           device: str = "cpu") -> dict:
+def _train(tmp: Path, dataset: Path, overrides: list[str], epochs: int | None,
+           patience: int | None, device: str = "cpu") -> dict:
+    """Train one run; ``epochs`` and ``patience`` of None keep the trainer's defaults."""
     from tailq.train import run
 
+    limits = [f"trainer.{k}={v}" for k, v in (("epochs", epochs), ("patience", patience))
+              if v is not None]
     cfg = compose("train", [f"dataset={dataset}", f"paths.root={tmp}", "progress=false",
-                             f"trainer.epochs={epochs}", f"trainer.patience={patience}",
-                             f"device={device}", *overrides])
+                             *limits, f"device={device}", *overrides])
     run_dir = run(cfg)
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["run_dir"] = run_dir
     return summary
 
 
-def _lightgbm(prepared, scorer: Scorer) -> tuple[np.ndarray, float]:
+def _lightgbm(prepared, scorer: Scorer, threads: int = 2) -> tuple[np.ndarray, float]:
     import lightgbm as lgb
 
     train, val = prepared.frame("train"), prepared.frame("val")
@@ -86,7 +88,7 @@ def _lightgbm(prepared, scorer: Scorer) -> tuple[np.ndarray, float]:
     preds, start = [], time.perf_counter()
     for alpha in LEVELS:
         params = {"objective": "quantile", "alpha": alpha, "learning_rate": 0.1,
-                  "num_leaves": 63, "min_data_in_leaf": 50, "num_threads": 2, "verbose": -1}
+                  "num_leaves": 63, "min_data_in_leaf": 50, "num_threads": threads, "verbose": -1}
         booster = lgb.train(params, lgb.Dataset(x, y), num_boost_round=1000,
                             valid_sets=[lgb.Dataset(xv, yv)],
                             callbacks=[lgb.early_stopping(30, verbose=False)])
