@@ -245,6 +245,8 @@ class _ScoringConfig:
     dataset: str | None = None  # score on this prepared dataset instead of each run's own
     subset: str = field(default=Settings.subset, metadata=rule(one_of("train", "val", "test")))
     baseline: str | None = None  # a run dir or display name: differences are vs it
+    quantiles: QuantilesConfig = field(default_factory=QuantilesConfig)  # the levels preset
+    # the levels scored (default: the quantiles preset's)
     levels: list[float] = field(default_factory=lambda: _settings_default("levels"),
                                 metadata=rule(levels))
     intervals: dict[str, list[float]] = field(  # central intervals from these quantile pairs

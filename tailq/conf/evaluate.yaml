@@ -2,4 +2,7 @@
 defaults:
   - schema/evaluate@_here_
   - paths: default
+  - quantiles: paper
   - _self_
+
+levels: ${quantiles.levels}

@@ -4,4 +4,7 @@
 defaults:
   - schema/report@_here_
   - paths: default
+  - quantiles: paper
   - _self_
+
+levels: ${quantiles.levels}

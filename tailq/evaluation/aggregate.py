@@ -119,7 +119,7 @@ def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.n
         method: The method; its summary gives ``model``, ``coupling`` and ``table_rank``.
         plan: The levels it was scored at.
         store: Its per-vehicle sums (``pin``, ``cov``, ``cross``, ``in``, ``width``, ``crps``,
-            ``pin_clean``), each (V, ...).
+            ``pin_clean``, ``qerr``), each (V, ...).
         v: The number of vehicles.
         n: The rows per vehicle, (V,).
         prepared: The dataset scored.
@@ -141,7 +141,8 @@ def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.n
         "pinball": {}, "pinball_per_dim": {a: {} for a in actions},
         "coverage": {}, "coverage_per_dim": {a: {} for a in actions}, "intervals": {},
         "crossing_rate": store.get("cross", v).sum() / total,
-        "crps": None, "oracle_ratio": None,
+        "crps": None, "oracle_ratio": None, "quantile_error": None,
+        "quantile_error_per_dim": None,
     }
     for i, alpha in enumerate(plan.levels):
         key = level_key(alpha)
@@ -170,10 +171,19 @@ def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.n
             boot.add(crps[:, j], n, entry["crps"]["per_dim"], name)
     if oracle is not None:
         clean = store.get("pin_clean", v)  # (V, L, D)
-        entry["oracle_ratio"] = {}
+        qerr, governed = store.get("qerr", v), oracle.clean_rows(v)  # (V, L, D), (V,)
+        entry["oracle_ratio"], entry["quantile_error"] = {}, {}
+        entry["quantile_error_per_dim"] = {a: {} for a in actions}
         for i, alpha in enumerate(plan.levels):
+            key = level_key(alpha)
             boot.add(clean[:, i].mean(-1), oracle.pinball_sums(alpha, v),
-                     entry["oracle_ratio"], level_key(alpha))
+                     entry["oracle_ratio"], key)
+            boot.add(qerr[:, i].mean(-1), governed, entry["quantile_error"], key)
+            for j, name in enumerate(actions):
+                if len(actions) > 1:
+                    boot.add(qerr[:, i, j], governed, entry["quantile_error_per_dim"][name], key)
+        if len(actions) == 1:
+            entry["quantile_error_per_dim"][actions[0]] = entry["quantile_error"]
     return entry
 
 

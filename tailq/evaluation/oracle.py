@@ -44,13 +44,24 @@ class OracleScore:
         self.oracle, self.levels, self.sums = oracle, levels, VehicleSums()
 
     def add(self, s: np.ndarray, a: np.ndarray, clean: np.ndarray, feature_set: str,
-            blocks: VehicleBlocks) -> None:
-        """Add one batch: states (N, F), actions (N, D), rows not overridden (N,)."""
+            blocks: VehicleBlocks) -> np.ndarray:
+        """Add one batch: states (N, F), actions (N, D), rows not overridden (N,); returns the
+        exact quantiles (N, L, D) at the configured levels (dim j > 0 given the true actions
+        before it)."""
         q = np.asarray(self.oracle.quantiles(s, np.asarray(self.levels), a, feature_set))
         keep = clean[:, None, None]
         self.sums.add("n_clean", clean.astype(float), blocks)
         self.sums.add("pin", pinball(a, q, self.levels) * keep, blocks)
         self.sums.add("cov", covered(a, q) & keep, blocks)
+        return q
+
+    def columns(self, levels: list[float]) -> list[int]:
+        """The indices of ``levels`` (a method's) among the configured ones."""
+        return [level_index(alpha, self.levels) for alpha in levels]
+
+    def clean_rows(self, v: int) -> np.ndarray:
+        """The rows the oracle governs, per vehicle (V,)."""
+        return self.sums.get("n_clean", v)
 
     def pinball_sums(self, alpha: float, v: int) -> np.ndarray:
         """The per-vehicle sums (V,) of the oracle's loss at ``alpha``, averaged over dims."""

@@ -41,8 +41,10 @@ def _model_dtype(model: Any) -> torch.dtype:
 
 
 def _add_batch(store: VehicleSums, plan: Plan, a: np.ndarray, q: np.ndarray,
-               clean: np.ndarray | None, blocks: VehicleBlocks) -> None:
-    """Add one batch of a method's quantiles ``q`` (N, A, D) at ``plan.alphas()``."""
+               clean: np.ndarray | None, blocks: VehicleBlocks,
+               exact: np.ndarray | None = None) -> None:
+    """Add one batch of a method's quantiles ``q`` (N, A, D) at ``plan.alphas()``; ``exact``
+    (N, L, D) are the oracle's quantiles at ``plan.levels``, where the data has an oracle."""
     q_lv = q[:, [plan.index(x) for x in plan.levels]]  # (N, L, D)
     pin = M.pinball(a, q_lv, plan.levels)
     store.add("pin", pin, blocks)
@@ -58,6 +60,8 @@ def _add_batch(store: VehicleSums, plan: Plan, a: np.ndarray, q: np.ndarray,
         store.add("crps", M.crps_from_quantiles(a, q[:, len(plan.sorted_alphas):]), blocks)
     if clean is not None:
         store.add("pin_clean", pin * clean[:, None, None], blocks)
+    if exact is not None:
+        store.add("qerr", np.abs(q_lv - exact) * clean[:, None, None], blocks)
 
 
 def score_dataset(
@@ -99,16 +103,17 @@ def score_dataset(
             s = frame[features].to_numpy(np.float64, copy=True)  # (N, F), writable for torch
             a = frame[actions].to_numpy(np.float64, copy=True)  # (N, D) m/s²
             rows.add("n", np.ones(len(s)), blocks)
-            clean = None
+            clean, exact = None, None
             if truth is not None:
                 clean = ~frame["override"].to_numpy(bool) if has_override else np.ones(
                     len(s), bool)
-                truth.add(s, a, clean, prepared.feature_set, blocks)
+                exact = truth.add(s, a, clean, prepared.feature_set, blocks)  # (N, L, D)
             for method, plan, store, dtype in zip(methods, plans, sums, dtypes, strict=True):
                 q = method.model.quantiles(
                     _tensor(s, dtype, device), _tensor(plan.alphas(), dtype, device),
                     _tensor(a, dtype, device) if len(actions) > 1 else None)
-                _add_batch(store, plan, a, q.double().cpu().numpy(), clean, blocks)
+                _add_batch(store, plan, a, q.double().cpu().numpy(), clean, blocks,
+                           None if exact is None else exact[:, truth.columns(plan.levels)])
             bar.advance(len(s))
 
     v = len(index)

@@ -155,6 +155,17 @@ def loss_tables(metrics: dict, feature_set: str) -> list[Table]:
             f"Table {roman} (ratio): pinball loss / oracle pinball loss, {feature_set}, "
             "override rows excluded", f"ratio-{feature_set}", cols,
             rows(lambda e: e.get("oracle_ratio"), methods), fmt="{:.3f}"))
+    if oracles and any(m.get("quantile_error") for m in methods):
+        tables.append(Table(
+            f"Table {roman} (quantile error): mean |q̂ − q| to the oracle's quantile (m/s²),"
+            f" {feature_set}{avg}, override rows excluded", f"qerror-{feature_set}", cols,
+            rows(lambda e: e.get("quantile_error"), methods), fmt="{:.4f}"))
+        for a in actions if len(actions) > 1 else []:
+            tables.append(Table(
+                f"Table {roman} (quantile error, {a}): mean |q̂ − q| (m/s²), {feature_set}",
+                f"qerror-{feature_set}-{a}", cols,
+                rows(lambda e, a=a: (e.get("quantile_error_per_dim") or {}).get(a), methods),
+                fmt="{:.4f}", detail=True))
     return tables
 
 

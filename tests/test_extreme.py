@@ -1,0 +1,106 @@
+"""Extreme levels: the oracle is exact out to 1e-5 / 0.99999, and evaluate scores the quantile
+error against it at any level."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import TINY_DATA, last_output, norm_ppf, run_cli
+from test_evaluate import GaussianModel, GaussianOracle, _prepared, _truth, make_prepared
+
+from tailq.config import compose
+from tailq.data.synthetic.model import (
+    lat_components,
+    oracle_cdf_lon,
+    oracle_quantile_lat,
+    oracle_quantile_lon,
+    sample_lon,
+)
+from tailq.evaluation.plan import Method, Settings
+from tailq.evaluation.scoring import score_dataset
+
+EXTREME = [float(x) for x in compose("train", ["quantiles=extreme"]).quantiles.levels]
+# free flow at 30 m/s; and a close, closing follower (the braking component dominates)
+STATES = np.array([[30.0, 1.0, 0.0, 30.0, 30.0], [8.0, 0.5, 0.2, 16.0, 12.0]])
+
+
+@pytest.mark.parametrize("row", [0, 1])
+def test_oracle_matches_monte_carlo_of_the_sampler_at_extreme_levels(row: int):
+    n = 4_000_000  # 40 draws expected below the 1e-5 quantile
+    draws = sample_lon(np.repeat(STATES[row:row + 1], n, axis=0), np.random.default_rng(row))
+    q = oracle_quantile_lon(STATES[row:row + 1], EXTREME)[0]  # (L,) m/s^2
+    for alpha, q_alpha in zip(EXTREME, q, strict=True):
+        below = int((draws <= q_alpha).sum())
+        sd = math.sqrt(n * alpha * (1 - alpha))
+        assert abs(below - n * alpha) <= 5 * sd + 1, (alpha, below)
+
+
+def test_oracle_is_exact_in_the_far_tails():
+    rng = np.random.default_rng(0)
+    s = np.column_stack([rng.uniform(3, 80, 500), rng.uniform(0.2, 4, 500),
+                         rng.uniform(-0.3, 0.5, 500), rng.uniform(5, 40, 500),
+                         rng.uniform(5, 40, 500), rng.integers(0, 3, 500),
+                         rng.integers(0, 3, 500)]).astype(float)
+    alphas = np.array(EXTREME)
+    # the mixture's quantile puts exactly alpha below it, relative to the tail mass
+    q = oracle_quantile_lon(s[:, :5], alphas)  # (N, L)
+    tail = np.minimum(alphas, 1 - alphas)
+    np.testing.assert_allclose((oracle_cdf_lon(s[:, :5], q) - alphas) / tail, 0.0, atol=1e-5)
+    assert np.all(np.diff(q, axis=1) > 0)
+    # the lateral law is Laplace: its tails are analytic
+    a_lon = rng.normal(0, 1, 500)
+    c = lat_components(s, a_lon)
+    lower = c["loc"][:, None] + c["scale"][:, None] * np.log(2 * alphas[None, :3])
+    upper = c["loc"][:, None] - c["scale"][:, None] * np.log(2 * (1 - alphas[None, 3:]))
+    np.testing.assert_allclose(oracle_quantile_lat(s, a_lon, alphas),
+                               np.concatenate([lower, upper], axis=1), rtol=1e-9)
+
+
+@pytest.mark.parametrize("feature_set", ["1d", "2d"])
+def test_quantile_error_is_the_mean_distance_to_the_exact_quantile(feature_set: str,
+                                                                   tmp_path: Path):
+    prepared = _prepared(make_prepared(tmp_path, feature_set, vehicles=60, rows=20,
+                                       override_every=5))
+    levels = [*EXTREME[:3], 0.5, *EXTREME[3:]]
+    methods = [Method("exact", GaussianModel(d=len(prepared.action_names))),
+               Method("shifted", GaussianModel(shift=0.1, d=len(prepared.action_names))),
+               Method("wide", GaussianModel(1.4, d=len(prepared.action_names)))]
+    entries, _, _ = score_dataset(prepared, methods, Settings(levels=levels, bootstrap_n=30,
+                                                              crps_grid=0), GaussianOracle())
+    exact, shifted, wide = entries
+    test = prepared.frame("test")
+    clean = ~test["override"].to_numpy(bool)
+    sigma = _truth(test[prepared.feature_names].to_numpy())[1][clean, 0]  # (N,) m/s^2
+    # the models see float32 levels: 0.99999 is 0.99998999, 5e-5 m/s^2 lower at this tail
+    for alpha in levels:
+        key = f"{alpha:g}"
+        assert exact["quantile_error"][key]["value"] < 1e-4
+        assert shifted["quantile_error"][key]["value"] == pytest.approx(0.1, abs=1e-4)
+        # |1.4 sigma z(float32 alpha) - sigma z(alpha)|, over the rows the oracle governs
+        z32, z = norm_ppf(np.array([np.float32(alpha), alpha], dtype=np.float64))
+        want = sigma.mean() * abs(1.4 * z32 - z)
+        got = wide["quantile_error"][key]
+        assert got["value"] == pytest.approx(want, rel=1e-6, abs=1e-8), key
+        assert got["ci"][0] <= got["value"] <= got["ci"][1]
+        for name in prepared.action_names:
+            assert wide["quantile_error_per_dim"][name][key]["value"] == pytest.approx(
+                want, rel=1e-6, abs=1e-8)
+
+
+def test_train_and_evaluate_at_extreme_levels_from_the_cli(tmp_path: Path):
+    run = last_output(run_cli("train", *TINY_DATA, "model=qr", "quantiles=extreme",
+                              "trainer.epochs=1", "progress=false", f"paths.root={tmp_path}",
+                              cwd=tmp_path))
+    out = last_output(run_cli("evaluate", f"run={run}", "quantiles=extreme", "bootstrap.n=10",
+                              "figures=false", "progress=false", f"paths.root={tmp_path}",
+                              cwd=tmp_path))
+    (method,) = json.loads((out / "metrics.json").read_text())["methods"]
+    keys = [f"{a:g}" for a in EXTREME]
+    assert set(method["quantile_error"]) == set(keys)
+    assert all(method["quantile_error"][k]["value"] > 0 for k in keys)
+    table = (out / "table.md").read_text()
+    assert "quantile error" in table and "| 1e-05 | 0.0001 | 0.001 | 0.999 |" in table
