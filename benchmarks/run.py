@@ -34,6 +34,15 @@ BENCHES = [
      ["--recordings", "1", "--minutes", "2", "--epochs", "2", "--methods", "QR"] if QUICK
      else ["--recordings", "5", "--minutes", "15", "--epochs", "30", "--patience", "4",
            "--methods", "QR", "QR noncrossing", "QR 2 threads"], True),
+    ("training", "time to accuracy: training recipes against LightGBM",
+     "benchmarks.bench_training",
+     ["--recordings", "1", "--minutes", "2", "--methods", "QR-noncrossing"] if QUICK else [],
+     True),
+    ("scale", "at highD scale: prepare, training samples/s, projected reproduction",
+     "benchmarks.bench_scale", ["--recordings", "1", "--minutes", "1"] if QUICK else [], True),
+    ("extreme", "extreme levels: GPD tails and conformal calibration",
+     "benchmarks.bench_extreme",
+     ["--recordings", "2", "--minutes", "3", "--methods", "qr", "dgp"] if QUICK else [], True),
     ("couplings", "flow transformers: NLSQ vs spline, 1D and 2D", "benchmarks.bench_couplings",
      ["--recordings", "1", "--minutes", "2", "--epochs", "1", "--methods", "ANF-spline"]
      if QUICK else [], True),

@@ -91,11 +91,12 @@ class QuantilesConfig:
 
 @dataclass
 class TrainerConfig:
-    # onecycle at batch 4096 over 12 epochs: 1.4x (QR) to 14x (non-crossing QR) faster than the
-    # plateau schedule at batch 1024 over up to 40, at the same test pinball within seed noise
-    # (docs/models.md, Training)
+    # onecycle over 12 epochs of about 128 batches: 1.4x (QR) to 14x (non-crossing QR) faster
+    # than the plateau schedule at batch 1024 over up to 40, at the same test pinball within seed
+    # noise (docs/models.md, Training)
     epochs: int = field(default=12, metadata=rule(at_least(1)))
-    batch_size: int = field(default=4096, metadata=rule(at_least(1)))
+    # rows per batch; null: the training rows / 128, within [256, 4096] (tailq.train.batch_rows)
+    batch_size: int | None = field(default=None, metadata=rule(at_least(1)))
     lr: float = field(default=3.0e-3, metadata=rule(positive))
     # onecycle: warm-up then cosine decay over `epochs` (per batch); plateau: lr x lr_factor
     # after lr_patience epochs without a better validation loss
@@ -205,11 +206,37 @@ class PrepareConfig:
 
 
 @dataclass
+class TailConfig:
+    """``tail=gpd``: generalized Pareto tails beyond two threshold levels (docs/models.md)."""
+
+    name: str = field(default="none", metadata=rule(one_of("none", "gpd")))
+    lower: float = field(default=0.01, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
+    upper: float = field(default=0.99, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
+    # the other end of the state's spread that scales the GPD: q_upper - q_inner
+    inner: float = field(default=0.5, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
+    min_exceedances: int = field(default=30, metadata=rule(at_least(10)))  # per tail and dim
+
+
+@dataclass
+class CalibrateConfig:
+    """``calibrate=conformal``: split-conformal shifts of every level from a calibration part
+    of the train split (docs/models.md)."""
+
+    name: str = field(default="none", metadata=rule(one_of("none", "conformal")))
+    # share of the train split's vehicles set aside (by vehicle, seeded by trainer.seed)
+    fraction: float = field(default=0.2, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
+    bins: int = field(default=0, metadata=rule(at_least(0)))  # > 0: Mondrian, by feature `by`
+    by: str = "thw"
+
+
+@dataclass
 class TrainConfig(PrepareConfig):
     model: Any = MISSING
     coupling: CouplingConfig = field(default_factory=CouplingConfig)
     quantiles: QuantilesConfig = field(default_factory=QuantilesConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    tail: TailConfig = field(default_factory=TailConfig)
+    calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
     dataset: str | None = None  # a prepared dataset dir; null = prepare from data/... on demand
     resume: str | None = None  # a run dir: continue its last checkpoint in place
     device: str = "cpu"  # auto | cpu | cuda | cuda:N | mps

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
@@ -26,7 +27,9 @@ from tailq.models import (
     save_model,
 )
 from tailq.models.base import pinball_loss
+from tailq.models.conformal import fit_calibration
 from tailq.models.registry import model_class
+from tailq.models.tails import fit_tails
 from tailq.optim import LevelAdam, make_schedule
 from tailq.progress import progress
 from tailq.runs import (
@@ -38,7 +41,7 @@ from tailq.runs import (
     provenance,
 )
 
-__all__ = ["validation_scores", "validation_pinball", "fit", "run"]
+__all__ = ["batch_rows", "validation_scores", "validation_pinball", "fit", "run"]
 
 VAL_SEED = 12345  # fixed RNG for stochastic validation losses (AQF's Monte Carlo alphas)
 # keys or prefixes a resumed run takes; paths.* only say where new outputs would go
@@ -47,9 +50,41 @@ RESUME_KEYS = ("epoch", "history", "best_val", "bad_epochs", "best_epoch", "best
                "optim", "scheduler", "order_rng", "torch_rng")  # of last.pt
 
 
+def batch_rows(batch_size: int | None, n_train: int) -> int:
+    """Rows per training batch: ``batch_size``, or for None about 128 batches an epoch, within
+    [256, 4096] rows.
+
+    A one-cycle run needs enough steps to settle the tail levels (1.5 k over 12 epochs held
+    the test pinball of the plateau schedule at 148 k and 508 k rows), while larger batches run
+    faster per row: so the batch grows with the data, up to where it stops paying.
+
+    Example:
+        >>> batch_rows(None, 150_000), batch_rows(None, 10_000_000), batch_rows(1024, 10)
+        (1172, 4096, 1024)
+    """
+    if batch_size is not None:
+        return int(batch_size)
+    return min(4096, max(256, math.ceil(n_train / 128)))
+
+
 def _tensors(prepared: Prepared, split: str) -> tuple[torch.Tensor, torch.Tensor]:
     s, a = prepared.arrays(split)
     return torch.tensor(s, dtype=torch.float32), torch.tensor(a, dtype=torch.float32)
+
+
+def calibration_rows(prepared: Prepared, fraction: float, seed: int) -> np.ndarray:
+    """The train split's rows set aside for calibration (N,) bool: ``fraction`` of its
+    vehicles, drawn with ``seed`` from their sorted keys, so never one vehicle on both sides."""
+    keys = prepared.frame("train", ["recording_id", "vehicle_id"])
+    vehicles = keys.drop_duplicates().sort_values(["recording_id", "vehicle_id"])
+    n_cal = max(1, round(fraction * len(vehicles)))
+    if n_cal >= len(vehicles):
+        raise TailqError(f"calibrate.fraction={fraction:g} leaves no training vehicle out of"
+                         f" {len(vehicles)}")
+    pick = np.random.default_rng(seed).permutation(len(vehicles))[:n_cal]
+    chosen = vehicles.iloc[pick].assign(_cal=True)
+    return keys.merge(chosen, how="left", on=["recording_id", "vehicle_id"])["_cal"].eq(
+        True).to_numpy()
 
 
 def _place(splits: list[tuple[torch.Tensor, ...]], device: torch.device) -> list[tuple]:
@@ -148,7 +183,8 @@ def fit(model: QuantileModel, train: tuple, val: tuple, tcfg: DictConfig, run_di
     else:
         optimizer = torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
                                      weight_decay=float(tcfg.weight_decay))
-    batch, epochs, patience = int(tcfg.batch_size), int(tcfg.epochs), int(tcfg.patience)
+    batch = batch_rows(tcfg.batch_size, len(s_train))
+    epochs, patience = int(tcfg.epochs), int(tcfg.patience)
     scheduler = make_schedule(optimizer, tcfg, math.ceil(len(s_train) / batch))
     order = torch.Generator().manual_seed(int(tcfg.seed) + 1)
     if resume_state is None:
@@ -313,9 +349,16 @@ def run(cfg: DictConfig) -> Path:
     model = build_model(kind, len(prepared.feature_names), len(prepared.action_names), norm,
                         **hparams).to(device)
     name = model.display_name
-    train, val = _place([_tensors(prepared, "train"), _tensors(prepared, "val")], device)
+    train = _tensors(prepared, "train")
+    calibration = None
+    if cfg.calibrate.name == "conformal":  # set aside before training, never trained on
+        held = torch.tensor(calibration_rows(prepared, float(cfg.calibrate.fraction),
+                                             int(cfg.trainer.seed)))
+        calibration = tuple(t[held] for t in train)
+        train = tuple(t[~held] for t in train)
+    train, val = _place([train, _tensors(prepared, "val")], device)
     if resume_state is not None:
-        return _train_into(run_dir, cfg, model, prepared, train, val, resume_state)
+        return _train_into(run_dir, cfg, model, prepared, train, val, calibration, resume_state)
     root, sub = _run_root(cfg)
     run_dir = new_run_dir(root, sub, f"{name}-{prepared.feature_set}")
     # A run that fails before its first checkpoint leaves nothing; after it, the run is
@@ -325,12 +368,14 @@ def run(cfg: DictConfig) -> Path:
         cfg = copy.deepcopy(cfg)
         OmegaConf.update(cfg, "dataset", str(prepared.path.resolve()))
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        return _train_into(run_dir, cfg, model, prepared, train, val, None)
+        return _train_into(run_dir, cfg, model, prepared, train, val, calibration, None)
 
 
 def _train_into(run_dir: Path, cfg: DictConfig, model: QuantileModel, prepared: Prepared,
-                train: tuple, val: tuple, resume_state: dict | None) -> Path:
-    """Fit ``model`` in ``run_dir`` and write its summary; Ctrl-C leaves it resumable."""
+                train: tuple, val: tuple, calibration: tuple | None,
+                resume_state: dict | None) -> Path:
+    """Fit ``model`` in ``run_dir``, then its tails and calibration if configured, and write
+    its summary; Ctrl-C leaves it resumable."""
     levels = [float(x) for x in cfg.quantiles.levels]
     try:
         state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
@@ -354,12 +399,20 @@ def _train_into(run_dir: Path, cfg: DictConfig, model: QuantileModel, prepared: 
         "best_epoch": max(state["best_epoch"]),  # the epoch of the last improvement kept
         "best_epoch_per_level": state["best_epoch"] if model.independent_levels else None,
         "epochs_run": state["epoch"], "train_seconds": seconds,
+        "batch_size": batch_rows(cfg.trainer.batch_size, len(train[0])),
         "val_pinball": {f"{lv:g}": float(pinball[i].mean()) for i, lv in enumerate(levels)},
         "val_pinball_per_dim": {d: {f"{lv:g}": float(pinball[i, j]) for i, lv in enumerate(levels)}
                                 for j, d in enumerate(prepared.action_names)},
         "val_crossing_rate": crossing,
         "provenance": provenance(),
     }
+    # evaluate scores a run with these both as trained and as "<name>+GPD" / "+conformal"
+    summary["tail"] = None if cfg.tail.name == "none" else fit_tails(  # on val: never trained on
+        best, *val, lower=float(cfg.tail.lower), upper=float(cfg.tail.upper),
+        inner=float(cfg.tail.inner), min_exceedances=int(cfg.tail.min_exceedances))
+    summary["calibration"] = None if calibration is None else fit_calibration(
+        best, *calibration, levels, prepared.feature_names, int(cfg.calibrate.bins),
+        str(cfg.calibrate.by))
     atomic_write_json(run_dir / "summary.json", summary)
     Console().print(f"{summary['name']} on {prepared.feature_set}: best epoch"
                     f" {summary['best_epoch']} of {state['epoch']}, val pinball " + " ".join(

@@ -10,6 +10,8 @@ defaults:
   - coupling: nlsq
   - quantiles: paper
   - trainer: default
+  - tail: none  # tail=gpd: generalized Pareto tails beyond tail.lower / tail.upper
+  - calibrate: none  # calibrate=conformal: conformal shifts from a calibration split
   - method: null  # a named method (model + coupling + hparams), e.g. method=aqf-spline
   - experiment: null  # a sweep preset: tailq train -m experiment=table1
   - _self_

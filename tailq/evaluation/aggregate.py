@@ -131,6 +131,7 @@ def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.n
     summary = method.summary
     entry: dict[str, Any] = {
         "name": method.name, "run": None if method.run is None else str(method.run),
+        "variant": summary.get("variant"),  # None as trained, "GPD" or "conformal"
         "model": summary.get("model", getattr(method.model, "kind", None)),
         "coupling": summary.get("coupling"),
         # runs trained before the summary recorded it: the loaded model knows it

@@ -117,19 +117,21 @@ class Plan:
     @classmethod
     def of(cls, model: Any, settings: Settings) -> Plan:
         fixed = model.fixed_levels
+        predicts = getattr(model, "predicts", None)  # fixed levels, and any beyond a GPD tail
         if fixed is None:
             levels, intervals, grid, note = settings.levels, settings.intervals, \
                 settings.crps_grid, None
         else:
             def trained(alpha: float) -> bool:
-                return level_index(alpha, fixed) is not None
+                return predicts(alpha) if predicts else level_index(alpha, fixed) is not None
 
             levels = [x for x in settings.levels if trained(x)]
             intervals = {k: v for k, v in settings.intervals.items()
                          if trained(v[0]) and trained(v[1])}
             skipped = [x for x in settings.levels if x not in levels]
             note = (f"{getattr(model, 'kind', 'model')} predicts only its trained levels "
-                    f"{fixed}; scored at those among the configured levels"
+                    f"{fixed}{' and those beyond its GPD tails' if predicts else ''}; scored at"
+                    " those among the configured levels"
                     + (f" (not at {skipped})" if skipped else "")
                     + "; no CRPS (a dense level grid is needed)")
             grid = 0

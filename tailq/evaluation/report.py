@@ -36,7 +36,7 @@ def merge_metrics(parts: list[dict]) -> dict:
     oracles: dict[str, dict] = {}
     for part in parts:
         for m in part["methods"]:
-            methods[(m.get("run") or m["name"], m["dataset"])] = dict(m)
+            methods[(m.get("run") or m["name"], m.get("variant"), m["dataset"])] = dict(m)
         for o in part.get("oracle", []):
             oracles[o["dataset"]] = o
     entries = list(methods.values())

@@ -1,0 +1,82 @@
+"""Extreme levels: quantile error to the oracle with and without GPD tails; conformal coverage."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+from benchmarks.bench_models import _train
+from benchmarks.bench_training import _prepared
+from benchmarks.common import markdown_row
+from tailq.config import compose
+from tailq.models.base import PAPER_LEVELS
+
+EXTREME = [float(x) for x in compose("train", ["quantiles=extreme"]).quantiles.levels]
+# Table I's methods, each with a GPD tail and a conformal calibration fitted after training
+METHODS = ["qr", "qr-noncrossing", "dgp", "anf-affine", "anf-nlsq", "aqf-affine", "aqf-nlsq"]
+
+
+def _cells(entry: dict, key: str, levels: list[float]) -> list[float | None]:
+    return [(entry.get(key) or {}).get(f"{a:g}", {}).get("value") for a in levels]
+
+
+def main(recordings: int, minutes: float, dataset: str | None, methods: list[str]) -> str:
+    from tailq.evaluation.evaluate import run as evaluate
+
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        prepared = _prepared(tmp, recordings, minutes, dataset)
+        runs = [_train(tmp, prepared.path, [f"method={m}", "tail=gpd", "calibrate=conformal"],
+                       None, None)["run_dir"] for m in methods]
+        direct = _train(tmp, prepared.path, ["method=qr", "quantiles=extreme"], None, None)
+        levels = sorted({*EXTREME, *PAPER_LEVELS})
+        out = evaluate(compose("evaluate", [
+            f"run=[{','.join(str(r) for r in [*runs, direct['run_dir']])}]",
+            f"levels=[{','.join(f'{a:g}' for a in levels)}]", f"paths.root={tmp}",
+            "progress=false", "figures=false", "crps_grid=0"]))
+        metrics = json.loads((out / "metrics.json").read_text())
+        n_train = prepared.manifest["rows"]["train"]
+    entries = metrics["methods"]
+    for e in entries:
+        if e["run"] == str(direct["run_dir"]):
+            e["name"] = "QR at the extreme levels"
+    head = "| method | " + " | ".join(f"{a:g}" for a in EXTREME) + " |"
+    rule = "|" + " --- |" * (len(EXTREME) + 1)
+    paper = "| method | " + " | ".join(f"{a:g}" for a in PAPER_LEVELS) + " |"
+    paper_rule = "|" + " --- |" * (len(PAPER_LEVELS) + 1)
+    extreme = [e for e in entries if e["variant"] != "conformal"]
+    pairs = [(e, next((c for c in entries if c["run"] == e["run"]
+                       and c["variant"] == "conformal"), None))
+             for e in entries if e["variant"] is None and e["name"] != "QR at the extreme levels"]
+    return "\n".join([
+        f"Known-truth set: {n_train:,} rows in the train split, of which each run trained on 80 %"
+        " of the vehicles (20 % set aside for `calibrate=conformal`); GPD tails fitted on the"
+        " validation split; defaults otherwise. Test split, override rows excluded.", "",
+        "Quantile error to the oracle, mean |q̂ − q| (m/s²), at levels beyond the paper's (–: the"
+        " model cannot give the level):", "", head, rule,
+        *(markdown_row(e["name"], _cells(e, "quantile_error", EXTREME)) for e in extreme), "",
+        "Coverage error (coverage − α) at the paper's levels, as trained and after conformal"
+        " calibration:", "", paper, paper_rule,
+        *(line for e, c in pairs for line in (
+            markdown_row(e["name"], [e["coverage"].get(f"{a:g}", {}).get("error")
+                                     for a in PAPER_LEVELS], "{:+.4f}"),
+            markdown_row(f"{e['name']}+conformal", [
+                (c or {}).get("coverage", {}).get(f"{a:g}", {}).get("error")
+                for a in PAPER_LEVELS], "{:+.4f}"))),
+    ])
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--recordings", type=int, default=5)
+    parser.add_argument("--minutes", type=float, default=15.0)
+    parser.add_argument("--dataset", help="a prepared dataset to use instead of generating one")
+    parser.add_argument("--methods", nargs="*", default=METHODS)
+    args = parser.parse_args()
+    with contextlib.redirect_stdout(sys.stderr):  # training logs are not the result
+        result = main(args.recordings, args.minutes, args.dataset, args.methods)
+    print(result)

@@ -1,0 +1,2 @@
+# No calibration: every training vehicle trains.
+name: none

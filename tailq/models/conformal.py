@@ -1,0 +1,116 @@
+"""Split-conformal calibration of quantile levels: finite-sample shifts from held-out rows."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from tailq.errors import TailqError
+from tailq.models.base import as_alphas, level_index
+
+__all__ = ["conformal_shift", "fit_calibration", "Conformal"]
+
+
+def conformal_shift(residuals: np.ndarray, alpha: float) -> float:
+    r"""The shift :math:`c` of a quantile estimate :math:`\hat q_\alpha` after which, for a new
+    row exchangeable with the ``residuals`` :math:`r_i = a_i - \hat q_\alpha(s_i)`,
+    :math:`P(a \le \hat q_\alpha + c) \ge \alpha` (levels ≥ 0.5) or
+    :math:`P(a < \hat q_\alpha + c) \le \alpha` (levels < 0.5: the lower tail, symmetrically).
+
+    :math:`c` is the :math:`\lceil (n+1)\alpha \rceil`-th smallest residual above the median
+    level and the :math:`\lfloor (n+1)\alpha \rfloor`-th below it (Romano et al. 2019, one side
+    at a time).
+
+    Example:
+        >>> r = np.arange(1.0, 100.0)  # n = 99
+        >>> conformal_shift(r, 0.9), conformal_shift(r, 0.1)
+        (90.0, 10.0)
+    """
+    r = np.sort(np.asarray(residuals, dtype=np.float64))
+    n = len(r)
+    rank = round((n + 1) * alpha, 9)  # no ceil of 90.00000000000001
+    k = math.ceil(rank) if alpha >= 0.5 else math.floor(rank)
+    if not 1 <= k <= n:
+        raise TailqError(f"calibrate=conformal: {n} calibration rows cannot calibrate level"
+                         f" {alpha:g} (it needs at least {math.ceil(1 / min(alpha, 1 - alpha))});"
+                         " raise calibrate.fraction or drop the level")
+    return float(r[k - 1])
+
+
+def _bin_of(values: np.ndarray, edges: Sequence[float]) -> np.ndarray:
+    return np.searchsorted(np.asarray(edges, dtype=np.float64), values, side="right")
+
+
+@torch.no_grad()
+def fit_calibration(model: Any, s: Tensor, a: Tensor, levels: Sequence[float],
+                    feature_names: Sequence[str], bins: int = 0, by: str = "thw",
+                    batch: int = 65_536) -> dict:
+    """Conformal shifts of ``model``'s quantiles at ``levels``, per action dim, from the
+    calibration rows ``(s, a)`` (never used in training); with ``bins`` > 0, per group of
+    ``bins`` equal-count bins of the feature ``by`` (Mondrian conformal).
+
+    Returns:
+        The calibration as :class:`Conformal` takes it (JSON-ready).
+    """
+    levels = sorted(float(x) for x in levels)
+    device = next(iter(model.parameters()), torch.empty(0)).device
+    q = torch.cat([model.quantiles(s[i:i + batch].to(device), levels,
+                                   a_cond=a[i:i + batch].to(device)).double().cpu()
+                   for i in range(0, len(s), batch)]).numpy()  # (N, L, D)
+    r = a.double().numpy()[:, None, :] - q  # (N, L, D) m/s^2
+    edges: list[float] = []
+    group = np.zeros(len(s), dtype=np.int64)
+    if bins > 0:
+        if by not in feature_names:
+            raise TailqError(f"calibrate.by={by}: not a feature ({', '.join(feature_names)})")
+        x = s[:, list(feature_names).index(by)].double().numpy()
+        edges = np.unique(np.quantile(x, np.arange(1, bins) / bins)).tolist()
+        group = _bin_of(x, edges)
+    shifts = [[[conformal_shift(r[group == g, i, j], alpha) for j in range(r.shape[2])]
+               for i, alpha in enumerate(levels)] for g in range(len(edges) + 1)]
+    return {"kind": "conformal", "levels": levels, "by": by if bins > 0 else None,
+            "edges": edges, "shifts": shifts, "rows": len(s)}  # shifts: (G, L, D)
+
+
+class Conformal(nn.Module):
+    """A fitted model whose quantile at each calibrated level is shifted by its conformal
+    correction (:func:`conformal_shift`); it predicts the calibrated levels only.
+
+    Arguments:
+        base: The fitted model.
+        params: What :func:`fit_calibration` returned.
+        feature_names: The features of ``s`` (to find the Mondrian feature).
+    """
+
+    def __init__(self, base: nn.Module, params: dict, feature_names: Sequence[str]) -> None:
+        super().__init__()
+        self.base, self.params = base, params
+        self.kind, self.n_actions = base.kind, base.n_actions
+        self.levels = [float(x) for x in params["levels"]]
+        self.register_buffer("shifts", torch.tensor(params["shifts"], dtype=torch.float64))
+        self.by = None if params.get("by") is None else list(feature_names).index(params["by"])
+
+    @property
+    def fixed_levels(self) -> list[float]:
+        return list(self.levels)
+
+    @torch.no_grad()
+    def quantiles(self, s: Tensor, alphas: Sequence[float] | Tensor,
+                  a_cond: Tensor | None = None) -> Tensor:
+        """Quantiles (N, L, D) in m/s^2 at calibrated levels, as
+        :meth:`QuantileModel.quantiles`."""
+        levels = as_alphas(alphas, s).tolist()
+        idx = [level_index(x, self.levels) for x in levels]
+        if None in idx:
+            raise ValueError(f"levels {levels} are not all among the calibrated {self.levels}")
+        group = torch.zeros(len(s), dtype=torch.long)
+        if self.by is not None:
+            group = torch.from_numpy(_bin_of(s[:, self.by].double().cpu().numpy(),
+                                             self.params["edges"]))
+        shift = self.shifts[group][:, idx].to(device=s.device, dtype=s.dtype)  # (N, L, D)
+        return self.base.quantiles(s, alphas, a_cond=a_cond).to(s.dtype) + shift

@@ -1,0 +1,204 @@
+"""Generalized Pareto tails beyond a fitted model's threshold quantiles (extreme value theory)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from tailq.errors import TailqError
+from tailq.models.base import as_alphas, level_index
+
+__all__ = ["fit_gpd", "gpd_quantile", "fit_tails", "GPDTail"]
+
+XI_RANGE = (-0.5, 1.0)  # shapes beyond: no finite variance (xi >= 1) or a poorly posed MLE
+
+
+def fit_gpd(z: np.ndarray) -> tuple[float, float]:
+    r"""Maximum-likelihood shape :math:`\xi` and scale :math:`\beta` of a generalized Pareto
+    distribution, :math:`P(Z > z) = (1 + \xi z / \beta)^{-1/\xi}`, fitted to exceedances
+    ``z > 0``.
+
+    The negative log-likelihood is minimised over :math:`(\xi, \log\beta)` by L-BFGS in float64,
+    with :math:`\xi` kept in ``XI_RANGE``, from the method-of-moments start.
+
+    Example:
+        >>> rng = np.random.default_rng(0)
+        >>> z = 0.5 * ((1 - rng.random(200_000)) ** -0.2 - 1) / 0.2  # xi = 0.2, beta = 0.5
+        >>> [round(x, 2) for x in fit_gpd(z)]
+        [0.2, 0.5]
+    """
+    z = np.asarray(z, dtype=np.float64)
+    if z.ndim != 1 or len(z) < 2 or not np.all(np.isfinite(z)) or np.any(z <= 0):
+        raise ValueError("fit_gpd needs at least two finite, positive exceedances")
+    mean, var = float(z.mean()), float(z.var())
+    xi0 = float(np.clip(0.5 * (1 - mean**2 / var), XI_RANGE[0] + 0.05, XI_RANGE[1] - 0.05))
+    lo, hi = XI_RANGE
+    # xi = lo + (hi - lo) * sigmoid(u): bounded without constraints
+    u = torch.tensor(math.log((xi0 - lo) / (hi - xi0)), dtype=torch.float64, requires_grad=True)
+    log_beta = torch.tensor(math.log(mean * (1 - xi0)), dtype=torch.float64, requires_grad=True)
+    data = torch.from_numpy(z)
+    opt = torch.optim.LBFGS([u, log_beta], max_iter=200, tolerance_grad=1e-12,
+                            tolerance_change=1e-14, line_search_fn="strong_wolfe")
+
+    def nll() -> Tensor:
+        xi = lo + (hi - lo) * torch.sigmoid(u)
+        t = 1 + xi * data / log_beta.exp()
+        # outside the support (1 + xi z / beta <= 0) the likelihood is zero
+        penalty = torch.relu(1e-12 - t).sum() * 1e12
+        body = torch.where(xi.abs() < 1e-9, data / log_beta.exp(),
+                           (1 + 1 / xi) * torch.log(t.clamp_min(1e-300)))
+        return log_beta * len(data) + body.sum() + penalty
+
+    def closure() -> Tensor:
+        opt.zero_grad()
+        loss = nll()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    xi = float(lo + (hi - lo) * torch.sigmoid(u.detach()))
+    return xi, float(log_beta.detach().exp())
+
+
+def gpd_quantile(excess_prob: Tensor, xi: float, beta: Tensor | float) -> Tensor:
+    r"""The excess over the threshold at which a GPD tail leaves ``excess_prob`` of the
+    threshold's exceedances above: :math:`\beta ((1/p)^\xi - 1) / \xi`, and
+    :math:`\beta \log(1/p)` at :math:`\xi = 0`. It is 0 at p = 1 and grows as p falls.
+
+    Example:
+        >>> gpd_quantile(torch.tensor([1.0, 0.1]), 0.0, 2.0)
+        tensor([0.0000, 4.6052])
+    """
+    log_inv = torch.log(1 / excess_prob)
+    if abs(xi) < 1e-9:
+        return beta * log_inv
+    return beta * torch.expm1(xi * log_inv) / xi
+
+
+@torch.no_grad()
+def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inner: float,
+              min_exceedances: int, batch: int = 65_536) -> dict:
+    """Fit a GPD to each tail of each action dim of ``model`` on held-out rows ``(s, a)``.
+
+    Upper tail of dim j: exceedances ``a_j - q_upper(s)`` of the rows above the model's
+    ``upper`` quantile, divided by the state's spread ``q_upper(s) - q_inner(s)``, so that the
+    GPD scale is ``beta * spread(s)``; the lower tail mirrors it below ``lower``. Dim j > 0 is
+    conditional on the true actions before it, as in training.
+
+    Returns:
+        The tail parameters as :class:`GPDTail` takes them (JSON-ready).
+    """
+    for level in (lower, inner, upper):
+        fixed = model.fixed_levels
+        if fixed is not None and level_index(level, fixed) is None:
+            raise TailqError(f"tail=gpd: level {level:g} is not among the model's trained levels"
+                             f" {fixed}; set tail.lower/inner/upper to trained levels")
+    if not 0 < lower < inner < upper < 1:
+        raise TailqError(f"tail=gpd needs 0 < tail.lower < tail.inner < tail.upper < 1, got"
+                         f" {lower:g}, {inner:g}, {upper:g}")
+    device = next(iter(model.parameters()), torch.empty(0)).device
+    q = torch.cat([model.quantiles(s[i:i + batch].to(device), [lower, inner, upper],
+                                   a_cond=a[i:i + batch].to(device)).double().cpu()
+                   for i in range(0, len(s), batch)])  # (N, 3, D)
+    a = a.double().cpu()
+    dims = []
+    for j in range(a.shape[1]):
+        q_lo, q_mid, q_hi = q[:, 0, j], q[:, 1, j], q[:, 2, j]
+        sides = {}
+        for side, over, spread in (("lower", q_lo - a[:, j], q_mid - q_lo),
+                                   ("upper", a[:, j] - q_hi, q_hi - q_mid)):
+            keep = (over > 0) & (spread > 0)
+            n = int(keep.sum())
+            if n < min_exceedances:
+                raise TailqError(
+                    f"tail=gpd: only {n} held-out rows lie beyond the model's"
+                    f" {lower if side == 'lower' else upper:g} quantile of action dim {j};"
+                    f" the fit needs tail.min_exceedances={min_exceedances} (more data, or"
+                    " thresholds further inside)")
+            xi, beta = fit_gpd((over[keep] / spread[keep]).numpy())
+            sides[side] = {"xi": xi, "beta": beta, "exceedances": n,
+                           "rate": n / len(a)}  # the model's held-out exceedance rate
+        dims.append(sides)
+    return {"kind": "gpd", "lower": lower, "inner": inner, "upper": upper, "dims": dims}
+
+
+class GPDTail(nn.Module):
+    """A fitted model whose quantiles beyond ``lower`` and ``upper`` follow GPD tails.
+
+    For :math:`\\alpha > \\alpha_u`,
+    :math:`\\hat q_\\alpha(s) = \\hat q_{\\alpha_u}(s) + \\beta\\,d(s)\\,
+    \\big(((1-\\alpha_u)/(1-\\alpha))^{\\xi} - 1\\big)/\\xi` with the spread
+    :math:`d(s) = \\hat q_{\\alpha_u}(s) - \\hat q_{\\alpha_m}(s)`, and mirrored below
+    :math:`\\alpha_l`; inside, the base model's quantiles. The tail is continuous at the
+    threshold (the excess is 0 there) and increasing in :math:`\\alpha` where the base's spread
+    is positive.
+
+    Arguments:
+        base: The fitted model (any :class:`~tailq.models.base.QuantileModel`).
+        params: What :func:`fit_tails` returned.
+    """
+
+    def __init__(self, base: nn.Module, params: dict) -> None:
+        super().__init__()
+        self.base, self.params = base, params
+        self.lower, self.inner, self.upper = (float(params[k]) for k in ("lower", "inner",
+                                                                          "upper"))
+        self.kind, self.n_actions = base.kind, base.n_actions
+
+    @property
+    def fixed_levels(self) -> list[float] | None:
+        """The base's levels inside the thresholds (any level beyond them, see :meth:`predicts`)."""
+        return self.base.fixed_levels
+
+    def predicts(self, alpha: float) -> bool:
+        """Whether the model gives level ``alpha``: any level beyond the thresholds, else the
+        base's."""
+        fixed = self.base.fixed_levels
+        return (alpha < self.lower or alpha > self.upper or fixed is None
+                or level_index(alpha, fixed) is not None)
+
+    def _tail(self, s: Tensor, alphas: Tensor, a_cond: Tensor | None) -> Tensor:
+        """Quantiles (N, K, D) at levels all beyond the thresholds."""
+        anchors = [self.lower, self.inner, self.upper]
+        n, d = len(s), self.n_actions
+        out = torch.empty(n, len(alphas), d, dtype=s.dtype, device=s.device)
+        for k, alpha in enumerate(alphas.tolist()):
+            cond = a_cond
+            if a_cond is None and d > 1:  # condition later dims on this level's earlier ones
+                cond = torch.zeros(n, d, dtype=s.dtype, device=s.device)
+            for j in range(d):
+                q = self.base.quantiles(s, anchors, a_cond=cond)[:, :, j]  # (N, 3)
+                side = self.params["dims"][j]["upper" if alpha > self.upper else "lower"]
+                # a crossing base (negative spread) gets a flat tail, never a decreasing one
+                if alpha > self.upper:
+                    spread = (q[:, 2] - q[:, 1]).clamp_min(0)
+                    p = torch.tensor((1 - alpha) / (1 - self.upper), dtype=torch.float64)
+                    out[:, k, j] = q[:, 2] + gpd_quantile(p, side["xi"], side["beta"] * spread)
+                else:
+                    spread = (q[:, 1] - q[:, 0]).clamp_min(0)
+                    p = torch.tensor(alpha / self.lower, dtype=torch.float64)
+                    out[:, k, j] = q[:, 0] - gpd_quantile(p, side["xi"], side["beta"] * spread)
+                if a_cond is None and d > 1 and j + 1 < d:
+                    cond = cond.clone()
+                    cond[:, j] = out[:, k, j]
+        return out
+
+    @torch.no_grad()
+    def quantiles(self, s: Tensor, alphas: Sequence[float] | Tensor,
+                  a_cond: Tensor | None = None) -> Tensor:
+        """Quantiles (N, L, D) in m/s^2, as :meth:`QuantileModel.quantiles`."""
+        as_alphas(alphas, s)  # checks the levels
+        levels = torch.as_tensor(alphas, dtype=torch.float64).reshape(-1).cpu()  # (L,)
+        beyond = (levels < self.lower) | (levels > self.upper)
+        out = torch.empty(len(s), len(levels), self.n_actions, dtype=s.dtype, device=s.device)
+        if (~beyond).any():
+            out[:, ~beyond] = self.base.quantiles(s, levels[~beyond].tolist(),
+                                                  a_cond=a_cond).to(s.dtype)
+        if beyond.any():
+            out[:, beyond] = self._tail(s, levels[beyond], a_cond)
+        return out

@@ -1,0 +1,156 @@
+"""GPD tails and conformal calibration: the estimators, their wrappers, and the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import last_output, run_cli
+from test_evaluate import make_prepared
+
+from tailq.errors import TailqError
+from tailq.models import Normalizer, build_model
+from tailq.models.conformal import Conformal, conformal_shift, fit_calibration
+from tailq.models.tails import GPDTail, fit_gpd, fit_tails
+
+FEATURES = ["dhw", "thw", "ttc_inv", "v_ego", "v_lead"]
+
+
+@pytest.mark.parametrize(("xi", "beta"), [(0.3, 0.5), (0.0, 1.2), (-0.2, 2.0)])
+def test_gpd_fit_recovers_shape_and_scale_of_simulated_pareto_data(xi: float, beta: float):
+    u = 1 - np.random.default_rng(1).random(100_000)
+    z = beta * np.log(1 / u) if xi == 0 else beta * (u ** -xi - 1) / xi
+    got_xi, got_beta = fit_gpd(z)
+    assert got_xi == pytest.approx(xi, abs=0.02)
+    assert got_beta == pytest.approx(beta, rel=0.03)
+
+
+def test_gpd_fit_refuses_what_is_not_an_exceedance():
+    with pytest.raises(ValueError, match="positive exceedances"):
+        fit_gpd(np.array([0.5, -0.1]))
+
+
+class Laplace(torch.nn.Module):
+    """A stand-in base model: Laplace(mu(s), b(s)) quantiles; exact for the data below."""
+
+    kind, fixed_levels, n_actions = "laplace", None, 1
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))  # a device and dtype to read
+
+    def quantiles(self, s, alphas, a_cond=None):
+        a = torch.as_tensor(alphas, dtype=torch.float64)[None, :, None]
+        mu, b = s[:, :1, None].double(), 0.2 + 0.1 * s[:, 1:2, None].double()
+        q = mu - b * torch.sign(a - 0.5) * torch.log1p(-2 * (a - 0.5).abs())
+        return q.to(s.dtype)
+
+
+def _laplace_rows(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    s = torch.rand(n, 5, generator=g, dtype=torch.float64) * 2
+    u = torch.rand(n, generator=g, dtype=torch.float64) - 0.5
+    a = s[:, 0] - (0.2 + 0.1 * s[:, 1]) * torch.sign(u) * torch.log1p(-2 * u.abs())
+    return s.float(), a[:, None].float()
+
+
+def test_gpd_tail_extrapolates_an_exponential_tail_and_joins_the_base():
+    s, a = _laplace_rows(200_000, 0)
+    base = Laplace()
+    params = fit_tails(base, s, a, lower=0.01, upper=0.99, inner=0.5, min_exceedances=30)
+    for side in params["dims"][0].values():  # Laplace tails are exponential: xi = 0
+        assert side["xi"] == pytest.approx(0.0, abs=0.05)
+    tailed = GPDTail(base, params)
+    test, _ = _laplace_rows(1000, 1)
+    levels = [1e-5, 1e-4, 1e-3, 0.999, 0.9999, 0.99999]
+    err = (tailed.quantiles(test, levels) - base.quantiles(test, levels)).abs()
+    spread = (base.quantiles(test, [0.99]) - base.quantiles(test, [0.5])).abs()
+    assert float((err / spread).max()) < 0.1  # the truth, out to 1e-5
+    # continuous at the thresholds, and monotone in alpha beyond them
+    for edge in (0.01, 0.99):
+        near = tailed.quantiles(test, [edge - 1e-7 if edge < 0.5 else edge + 1e-7])
+        assert torch.allclose(near, base.quantiles(test, [edge]), atol=1e-4)
+    grid = np.concatenate([np.geomspace(1e-6, 0.0099, 40), 1 - np.geomspace(0.0099, 1e-6, 40)])
+    q = tailed.quantiles(test, grid.tolist())[:, :, 0]
+    assert bool((q.diff(dim=1) > 0).all())
+
+
+def test_gpd_tail_of_qr_gives_levels_beyond_its_trained_ones_only():
+    norm = Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0])
+    qr = build_model("qr", 5, 1, norm, levels=[0.01, 0.25, 0.5, 0.99], hidden=8, depth=1)
+    s, a = _laplace_rows(20_000, 2)
+    opt = torch.optim.Adam(qr.parameters(), lr=0.03)
+    for _ in range(150):  # enough for ordered levels
+        opt.zero_grad()
+        qr.loss(s, a).backward()
+        opt.step()
+    qr.eval()
+    tailed = GPDTail(qr, fit_tails(qr, s, a, 0.01, 0.99, 0.5, 10))
+    assert tailed.predicts(1e-4) and tailed.predicts(0.25) and not tailed.predicts(0.3)
+    assert tailed.quantiles(s[:3], [1e-4, 0.25, 0.999]).shape == (3, 3, 1)
+    with pytest.raises(TailqError, match="not among the model's trained levels"):
+        fit_tails(qr, s, a, 0.01, 0.99, 0.75, 10)
+
+
+def test_too_few_exceedances_is_a_clear_error():
+    s, a = _laplace_rows(500, 3)
+    with pytest.raises(TailqError, match="only .* held-out rows lie beyond"):
+        fit_tails(Laplace(), s, a, 0.01, 0.99, 0.5, 30)
+
+
+def test_conformal_shift_reaches_its_coverage_on_held_out_data():
+    rng = np.random.default_rng(0)
+    for alpha in (0.001, 0.01, 0.99, 0.999):
+        hits = []
+        for _ in range(200):  # a biased estimate: the true quantile minus 0.5
+            r = rng.standard_normal(4000) + 0.5  # residuals a - q_hat
+            c = conformal_shift(r, alpha)
+            test = rng.standard_normal(4000) + 0.5
+            hits.append(np.mean(test <= c))
+        # at least alpha on average for upper levels, at most alpha for lower ones
+        assert abs(np.mean(hits) - alpha) < 3 * np.sqrt(alpha * (1 - alpha) / 4000 / 200) + 1e-4
+    with pytest.raises(TailqError, match="cannot calibrate level"):
+        conformal_shift(np.zeros(100), 0.999)
+
+
+def test_mondrian_calibration_shifts_each_bin_on_its_own():
+    s, a = _laplace_rows(50_000, 4)
+    a = a + torch.where(s[:, 1:2] > 1, 0.3, -0.3)  # the base is off by +-0.3 in two halves
+    base = Laplace()
+    params = fit_calibration(base, s, a, [0.05, 0.5, 0.95], FEATURES, bins=2)
+    model = Conformal(base, params, FEATURES)
+    test_s, test_a = _laplace_rows(50_000, 5)
+    test_a = test_a + torch.where(test_s[:, 1:2] > 1, 0.3, -0.3)
+    q = model.quantiles(test_s, [0.05, 0.5, 0.95])[:, :, 0]
+    (edge,) = params["edges"]  # the THW median of the calibration rows
+    for high in (True, False):
+        rows = (test_s[:, 1] > edge) == high
+        cov = (test_a[rows] <= q[rows]).float().mean(0)  # one shift would miss by 0.1 to 0.4
+        assert torch.allclose(cov, torch.tensor([0.05, 0.5, 0.95]), atol=0.025)
+    with pytest.raises(ValueError, match="not all among the calibrated"):
+        model.quantiles(test_s, [0.25])
+
+
+def test_tail_and_calibration_from_the_cli_are_scored_next_to_the_model(tmp_path: Path):
+    data = make_prepared(tmp_path, vehicles=300, rows=20)
+    run = last_output(run_cli("train", f"dataset={data}", "model=dgp", "tail=gpd",
+                              "tail.min_exceedances=10", "calibrate=conformal",
+                              "trainer.epochs=10", "progress=false", f"paths.root={tmp_path}",
+                              cwd=tmp_path))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["tail"]["kind"] == "gpd" and summary["calibration"]["kind"] == "conformal"
+    out = last_output(run_cli("evaluate", f"run={run}", "levels=[0.0001,0.01,0.3,0.99,0.9999]",
+                              "bootstrap.n=0", "figures=false", "progress=false",
+                              f"paths.root={tmp_path}", cwd=tmp_path))
+    methods = json.loads((out / "metrics.json").read_text())["methods"]
+    by_name = {m["name"]: m for m in methods}
+    assert [m["name"] for m in methods] == ["DGP", "DGP+GPD", "DGP+conformal"]
+    assert [m["variant"] for m in methods] == [None, "GPD", "conformal"]
+    assert set(by_name["DGP+GPD"]["pinball"]) == {"0.0001", "0.01", "0.3", "0.99", "0.9999"}
+    # calibrated at the trained levels (the paper's) only
+    assert set(by_name["DGP+conformal"]["pinball"]) == {"0.01", "0.99"}
+    table = (out / "table.md").read_text()
+    assert table.index("| DGP |") < table.index("| DGP+GPD |") < table.index("| DGP+conformal |")
