@@ -210,10 +210,12 @@ class TailConfig:
     """``tail=gpd``: generalized Pareto tails beyond two threshold levels (docs/models.md)."""
 
     name: str = field(default="none", metadata=rule(one_of("none", "gpd")))
-    lower: float = field(default=0.01, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
-    upper: float = field(default=0.99, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
-    # the other end of the state's spread that scales the GPD: q_upper - q_inner
-    inner: float = field(default=0.5, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
+    # thresholds, beyond which the GPD takes over: the further out, the closer a tail is to a
+    # GPD (Pickands-Balkema-de Haan), as far as the exceedances allow (docs/models.md)
+    lower: float = field(default=0.001, metadata=rule(between(0, 0.5, open_lo=True, open_hi=True)))
+    upper: float = field(default=0.999, metadata=rule(between(0.5, 1, open_lo=True, open_hi=True)))
+    # the local spread that scales the GPD: q_inner - q_lower below, q_upper - q_(1-inner) above
+    inner: float = field(default=0.01, metadata=rule(between(0, 0.5, open_lo=True, open_hi=True)))
     min_exceedances: int = field(default=30, metadata=rule(at_least(10)))  # per tail and dim
 
 

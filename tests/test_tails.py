@@ -60,15 +60,16 @@ def _laplace_rows(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
 def test_gpd_tail_extrapolates_an_exponential_tail_and_joins_the_base():
     s, a = _laplace_rows(200_000, 0)
     base = Laplace()
-    params = fit_tails(base, s, a, lower=0.01, upper=0.99, inner=0.5, min_exceedances=30)
+    params = fit_tails(base, s, a, lower=0.01, upper=0.99, inner=0.05, min_exceedances=30)
     for side in params["dims"][0].values():  # Laplace tails are exponential: xi = 0
         assert side["xi"] == pytest.approx(0.0, abs=0.05)
     tailed = GPDTail(base, params)
     test, _ = _laplace_rows(1000, 1)
     levels = [1e-5, 1e-4, 1e-3, 0.999, 0.9999, 0.99999]
     err = (tailed.quantiles(test, levels) - base.quantiles(test, levels)).abs()
-    spread = (base.quantiles(test, [0.99]) - base.quantiles(test, [0.5])).abs()
-    assert float((err / spread).max()) < 0.1  # the truth, out to 1e-5
+    thresholds = base.quantiles(test, [0.01] * 3 + [0.99] * 3)
+    extrapolated = (base.quantiles(test, levels) - thresholds).abs()
+    assert float((err / extrapolated).max()) < 0.1  # within 10 % of the way, out to 1e-5
     # continuous at the thresholds, and monotone in alpha beyond them
     for edge in (0.01, 0.99):
         near = tailed.quantiles(test, [edge - 1e-7 if edge < 0.5 else edge + 1e-7])
@@ -80,7 +81,7 @@ def test_gpd_tail_extrapolates_an_exponential_tail_and_joins_the_base():
 
 def test_gpd_tail_of_qr_gives_levels_beyond_its_trained_ones_only():
     norm = Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0])
-    qr = build_model("qr", 5, 1, norm, levels=[0.01, 0.25, 0.5, 0.99], hidden=8, depth=1)
+    qr = build_model("qr", 5, 1, norm, levels=[0.01, 0.25, 0.5, 0.75, 0.99], hidden=8, depth=1)
     s, a = _laplace_rows(20_000, 2)
     opt = torch.optim.Adam(qr.parameters(), lr=0.03)
     for _ in range(150):  # enough for ordered levels
@@ -88,17 +89,17 @@ def test_gpd_tail_of_qr_gives_levels_beyond_its_trained_ones_only():
         qr.loss(s, a).backward()
         opt.step()
     qr.eval()
-    tailed = GPDTail(qr, fit_tails(qr, s, a, 0.01, 0.99, 0.5, 10))
+    tailed = GPDTail(qr, fit_tails(qr, s, a, 0.01, 0.99, 0.25, 10))
     assert tailed.predicts(1e-4) and tailed.predicts(0.25) and not tailed.predicts(0.3)
     assert tailed.quantiles(s[:3], [1e-4, 0.25, 0.999]).shape == (3, 3, 1)
     with pytest.raises(TailqError, match="not among the model's trained levels"):
-        fit_tails(qr, s, a, 0.01, 0.99, 0.75, 10)
+        fit_tails(qr, s, a, 0.01, 0.99, 0.05, 10)
 
 
 def test_too_few_exceedances_is_a_clear_error():
     s, a = _laplace_rows(500, 3)
     with pytest.raises(TailqError, match="only .* held-out rows lie beyond"):
-        fit_tails(Laplace(), s, a, 0.01, 0.99, 0.5, 30)
+        fit_tails(Laplace(), s, a, 0.01, 0.99, 0.05, 30)
 
 
 def test_conformal_shift_reaches_its_coverage_on_held_out_data():
@@ -137,6 +138,7 @@ def test_mondrian_calibration_shifts_each_bin_on_its_own():
 def test_tail_and_calibration_from_the_cli_are_scored_next_to_the_model(tmp_path: Path):
     data = make_prepared(tmp_path, vehicles=300, rows=20)
     run = last_output(run_cli("train", f"dataset={data}", "model=dgp", "tail=gpd",
+                              "tail.lower=0.01", "tail.upper=0.99", "tail.inner=0.05",
                               "tail.min_exceedances=10", "calibrate=conformal",
                               "trainer.epochs=10", "progress=false", f"paths.root={tmp_path}",
                               cwd=tmp_path))

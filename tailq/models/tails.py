@@ -85,33 +85,34 @@ def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inne
               min_exceedances: int, batch: int = 65_536) -> dict:
     """Fit a GPD to each tail of each action dim of ``model`` on held-out rows ``(s, a)``.
 
-    Upper tail of dim j: exceedances ``a_j - q_upper(s)`` of the rows above the model's
-    ``upper`` quantile, divided by the state's spread ``q_upper(s) - q_inner(s)``, so that the
-    GPD scale is ``beta * spread(s)``; the lower tail mirrors it below ``lower``. Dim j > 0 is
-    conditional on the true actions before it, as in training.
+    Lower tail of dim j: exceedances ``q_lower(s) - a_j`` of the rows below the model's
+    ``lower`` quantile, divided by the state's local spread ``q_inner(s) - q_lower(s)``, so that
+    the GPD scale is ``beta * spread(s)``; the upper tail mirrors it above ``upper`` with the
+    spread ``q_upper(s) - q_{1 - inner}(s)``. Dim j > 0 is conditional on the true actions
+    before it, as in training.
 
     Returns:
         The tail parameters as :class:`GPDTail` takes them (JSON-ready).
     """
-    for level in (lower, inner, upper):
-        fixed = model.fixed_levels
+    if not 0 < lower < inner < 0.5 and 0.5 < 1 - inner < upper < 1:
+        raise TailqError(f"tail=gpd needs 0 < tail.lower < tail.inner < 0.5 and 1 - tail.inner <"
+                         f" tail.upper < 1, got {lower:g}, {inner:g}, {upper:g}")
+    anchors = [lower, inner, 1 - inner, upper]
+    fixed = model.fixed_levels
+    for level in anchors:
         if fixed is not None and level_index(level, fixed) is None:
             raise TailqError(f"tail=gpd: level {level:g} is not among the model's trained levels"
                              f" {fixed}; set tail.lower/inner/upper to trained levels")
-    if not 0 < lower < inner < upper < 1:
-        raise TailqError(f"tail=gpd needs 0 < tail.lower < tail.inner < tail.upper < 1, got"
-                         f" {lower:g}, {inner:g}, {upper:g}")
     device = next(iter(model.parameters()), torch.empty(0)).device
-    q = torch.cat([model.quantiles(s[i:i + batch].to(device), [lower, inner, upper],
+    q = torch.cat([model.quantiles(s[i:i + batch].to(device), anchors,
                                    a_cond=a[i:i + batch].to(device)).double().cpu()
-                   for i in range(0, len(s), batch)])  # (N, 3, D)
+                   for i in range(0, len(s), batch)])  # (N, 4, D)
     a = a.double().cpu()
     dims = []
     for j in range(a.shape[1]):
-        q_lo, q_mid, q_hi = q[:, 0, j], q[:, 1, j], q[:, 2, j]
         sides = {}
-        for side, over, spread in (("lower", q_lo - a[:, j], q_mid - q_lo),
-                                   ("upper", a[:, j] - q_hi, q_hi - q_mid)):
+        for side, over, spread in (("lower", q[:, 0, j] - a[:, j], q[:, 1, j] - q[:, 0, j]),
+                                   ("upper", a[:, j] - q[:, 3, j], q[:, 3, j] - q[:, 2, j])):
             keep = (over > 0) & (spread > 0)
             n = int(keep.sum())
             if n < min_exceedances:
@@ -128,15 +129,15 @@ def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inne
 
 
 class GPDTail(nn.Module):
-    """A fitted model whose quantiles beyond ``lower`` and ``upper`` follow GPD tails.
+    r"""A fitted model whose quantiles beyond ``lower`` and ``upper`` follow GPD tails.
 
-    For :math:`\\alpha > \\alpha_u`,
-    :math:`\\hat q_\\alpha(s) = \\hat q_{\\alpha_u}(s) + \\beta\\,d(s)\\,
-    \\big(((1-\\alpha_u)/(1-\\alpha))^{\\xi} - 1\\big)/\\xi` with the spread
-    :math:`d(s) = \\hat q_{\\alpha_u}(s) - \\hat q_{\\alpha_m}(s)`, and mirrored below
-    :math:`\\alpha_l`; inside, the base model's quantiles. The tail is continuous at the
-    threshold (the excess is 0 there) and increasing in :math:`\\alpha` where the base's spread
-    is positive.
+    For :math:`\alpha > \alpha_u`,
+    :math:`\hat q_\alpha(s) = \hat q_{\alpha_u}(s) + \beta\,d(s)\,
+    \big(((1-\alpha_u)/(1-\alpha))^{\xi} - 1\big)/\xi` with the local spread
+    :math:`d(s) = \hat q_{\alpha_u}(s) - \hat q_{1-\alpha_i}(s)`, and mirrored below
+    :math:`\alpha_l` with :math:`d(s) = \hat q_{\alpha_i}(s) - \hat q_{\alpha_l}(s)`; between
+    the thresholds, the base model's quantiles. The tail is continuous at the threshold (the
+    excess is 0 there) and increasing in :math:`\alpha` where the spread is positive.
 
     Arguments:
         base: The fitted model (any :class:`~tailq.models.base.QuantileModel`).
@@ -164,7 +165,7 @@ class GPDTail(nn.Module):
 
     def _tail(self, s: Tensor, alphas: Tensor, a_cond: Tensor | None) -> Tensor:
         """Quantiles (N, K, D) at levels all beyond the thresholds."""
-        anchors = [self.lower, self.inner, self.upper]
+        anchors = [self.lower, self.inner, 1 - self.inner, self.upper]
         n, d = len(s), self.n_actions
         out = torch.empty(n, len(alphas), d, dtype=s.dtype, device=s.device)
         for k, alpha in enumerate(alphas.tolist()):
@@ -172,14 +173,15 @@ class GPDTail(nn.Module):
             if a_cond is None and d > 1:  # condition later dims on this level's earlier ones
                 cond = torch.zeros(n, d, dtype=s.dtype, device=s.device)
             for j in range(d):
-                q = self.base.quantiles(s, anchors, a_cond=cond)[:, :, j]  # (N, 3)
-                side = self.params["dims"][j]["upper" if alpha > self.upper else "lower"]
+                q = self.base.quantiles(s, anchors, a_cond=cond)[:, :, j]  # (N, 4)
                 # a crossing base (negative spread) gets a flat tail, never a decreasing one
                 if alpha > self.upper:
-                    spread = (q[:, 2] - q[:, 1]).clamp_min(0)
+                    side = self.params["dims"][j]["upper"]
+                    spread = (q[:, 3] - q[:, 2]).clamp_min(0)
                     p = torch.tensor((1 - alpha) / (1 - self.upper), dtype=torch.float64)
-                    out[:, k, j] = q[:, 2] + gpd_quantile(p, side["xi"], side["beta"] * spread)
+                    out[:, k, j] = q[:, 3] + gpd_quantile(p, side["xi"], side["beta"] * spread)
                 else:
+                    side = self.params["dims"][j]["lower"]
                     spread = (q[:, 1] - q[:, 0]).clamp_min(0)
                     p = torch.tensor(alpha / self.lower, dtype=torch.float64)
                     out[:, k, j] = q[:, 0] - gpd_quantile(p, side["xi"], side["beta"] * spread)

@@ -1,4 +1,5 @@
-# Generalized Pareto tails beyond the model's 0.01 and 0.99 quantiles, fitted to the validation
-# split's exceedances with a scale proportional to the state's spread q_0.99 - q_0.5 (and
-# q_0.5 - q_0.01 below): evaluate scores the run both as trained and as "<name>+GPD".
+# Generalized Pareto tails beyond the model's 0.001 and 0.999 quantiles (tail.lower, tail.upper),
+# fitted to the validation split's exceedances with a scale proportional to the state's local
+# spread q_0.01 - q_0.001 (and q_0.999 - q_0.99 above; tail.inner = 0.01): evaluate scores the run
+# both as trained and as "<name>+GPD". Thresholds at 0.01 / 0.99 need 10x fewer rows.
 name: gpd
