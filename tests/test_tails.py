@@ -96,6 +96,29 @@ def test_gpd_tail_of_qr_gives_levels_beyond_its_trained_ones_only():
         fit_tails(qr, s, a, 0.01, 0.99, 0.05, 10)
 
 
+class Chained(Laplace):
+    """A 2D stand-in: a_lon as :class:`Laplace`, a_lat = a_cond[:, 0] / 2 + Laplace noise (the
+    lateral quantile conditional on the longitudinal action)."""
+
+    n_actions = 2
+
+    def quantiles(self, s, alphas, a_cond=None):
+        lon = super().quantiles(s, alphas)  # (N, L, 1)
+        given = lon[:, :, 0] if a_cond is None else a_cond[:, :1].expand(-1, lon.shape[1])
+        return torch.cat([lon, (given / 2 + lon[:, :, 0] - s[:, :1])[:, :, None]], dim=2)
+
+
+def test_2d_tail_without_given_actions_conditions_on_its_own_longitudinal_quantile():
+    s, a_lon = _laplace_rows(100_000, 6)
+    base = Chained()
+    a = torch.cat([a_lon, a_lon / 2 + _laplace_rows(100_000, 7)[1] - s[:, :1]], dim=1)
+    tailed = GPDTail(base, fit_tails(base, s, a, 0.01, 0.99, 0.05, 30))
+    for alpha in (1e-4, 0.9999):
+        free = tailed.quantiles(s[:50], [alpha])  # (50, 1, 2)
+        given = torch.stack([free[:, 0, 0], torch.zeros(50)], dim=1)
+        assert torch.allclose(free, tailed.quantiles(s[:50], [alpha], a_cond=given))
+
+
 def test_too_few_exceedances_is_a_clear_error():
     s, a = _laplace_rows(500, 3)
     with pytest.raises(TailqError, match="only .* held-out rows lie beyond"):
@@ -135,8 +158,10 @@ def test_mondrian_calibration_shifts_each_bin_on_its_own():
         model.quantiles(test_s, [0.25])
 
 
-def test_tail_and_calibration_from_the_cli_are_scored_next_to_the_model(tmp_path: Path):
-    data = make_prepared(tmp_path, vehicles=300, rows=20)
+@pytest.mark.parametrize("feature_set", ["1d", "2d"])
+def test_tail_and_calibration_from_the_cli_are_scored_next_to_the_model(feature_set: str,
+                                                                        tmp_path: Path):
+    data = make_prepared(tmp_path, feature_set, vehicles=300, rows=20)
     run = last_output(run_cli("train", f"dataset={data}", "model=dgp", "tail=gpd",
                               "tail.lower=0.01", "tail.upper=0.99", "tail.inner=0.05",
                               "tail.min_exceedances=10", "calibrate=conformal",
