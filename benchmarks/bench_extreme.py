@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -32,7 +33,9 @@ def main(recordings: int, minutes: float, dataset: str | None, methods: list[str
         prepared = _prepared(tmp, recordings, minutes, dataset)
         runs = [_train(tmp, prepared.path, [f"method={m}", "tail=gpd", "calibrate=conformal"],
                        None, None)["run_dir"] for m in methods]
-        direct = _train(tmp, prepared.path, ["method=qr", "quantiles=extreme"], None, None)
+        # on the same 80 % of the training vehicles as the others (its calibration unused)
+        direct = _train(tmp, prepared.path, ["method=qr", "quantiles=extreme",
+                                             "calibrate=conformal"], None, None)
         levels = sorted({*EXTREME, *PAPER_LEVELS})
         out = evaluate(compose("evaluate", [
             f"run=[{','.join(str(r) for r in [*runs, direct['run_dir']])}]",
@@ -42,8 +45,10 @@ def main(recordings: int, minutes: float, dataset: str | None, methods: list[str
         n_train = prepared.manifest["rows"]["train"]
     entries = metrics["methods"]
     for e in entries:
+        e["name"] = re.sub(r" \[[^]]*\]", "", e["name"])  # two QR runs: named apart below
         if e["run"] == str(direct["run_dir"]):
-            e["name"] = "QR at the extreme levels"
+            e["name"] = "QR at the extreme levels" + (f"+{e['variant']}" if e["variant"] else "")
+    entries = [e for e in entries if e["name"] != "QR at the extreme levels+conformal"]
     head = "| method | " + " | ".join(f"{a:g}" for a in EXTREME) + " |"
     rule = "|" + " --- |" * (len(EXTREME) + 1)
     paper = "| method | " + " | ".join(f"{a:g}" for a in PAPER_LEVELS) + " |"

@@ -91,8 +91,8 @@ class QuantilesConfig:
 
 @dataclass
 class TrainerConfig:
-    # onecycle over 12 epochs of about 128 batches: 1.4x (QR) to 14x (non-crossing QR) faster
-    # than the plateau schedule at batch 1024 over up to 40, at the same test pinball within seed
+    # onecycle over 12 epochs of about 128 batches: 2.5x (QR) to 4.5x (AQF-nlsq) faster than
+    # the plateau schedule at batch 1024 over up to 40, at the same test pinball within seed
     # noise (docs/models.md, Training)
     epochs: int = field(default=12, metadata=rule(at_least(1)))
     # rows per batch; null: the training rows / 128, within [256, 4096] (tailq.train.batch_rows)
