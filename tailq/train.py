@@ -306,6 +306,12 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
     if not (run_dir / "last.pt").is_file() or not (run_dir / "config.yaml").is_file():
         raise TailqError(f"{run_dir}: not a resumable training run (no last.pt/config.yaml)")
     saved = OmegaConf.load(run_dir / "config.yaml")
+    # runs saved before these keys existed: trained with the plateau schedule, no tail, no
+    # calibration
+    for key, value in (("trainer.schedule", "plateau"), ("trainer.warmup", 0.05),
+                       ("tail", {"name": "none"}), ("calibrate", {"name": "none"})):
+        if OmegaConf.select(saved, key) is None:
+            OmegaConf.update(saved, key, value, force_add=True)
     from hydra.core.hydra_config import HydraConfig
 
     if HydraConfig.initialized():

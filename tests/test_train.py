@@ -121,6 +121,19 @@ def test_interrupted_one_cycle_run_resumes_to_the_same_numbers(model: str, tmp_p
                                   pd.read_csv(part / "metrics.csv").drop(columns="seconds"))
 
 
+def test_a_run_saved_before_the_schedule_keys_resumes_on_its_plateau_schedule(tmp_path: Path):
+    from omegaconf import OmegaConf
+
+    run_dir = _train(tmp_path, "model=dgp", "trainer.schedule=plateau", "trainer.epochs=2")
+    saved = OmegaConf.load(run_dir / "config.yaml")
+    for key in ("schedule", "warmup"):
+        del saved.trainer[key]
+    del saved["tail"], saved["calibrate"]
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(saved))
+    run_cli("train", f"resume={run_dir}", "trainer.epochs=3", cwd=tmp_path)
+    assert torch.load(run_dir / "last.pt", weights_only=True)["epoch"] == 3
+
+
 @pytest.mark.parametrize("schedule", ["plateau", "onecycle"])
 def test_resume_with_a_lower_lr_scales_the_rates(schedule: str, tmp_path: Path):
     run_dir = _train(tmp_path, "model=dgp", f"trainer.schedule={schedule}", "trainer.epochs=3")
