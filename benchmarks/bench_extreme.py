@@ -31,11 +31,11 @@ def main(recordings: int, minutes: float, dataset: str | None, methods: list[str
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         prepared = _prepared(tmp, recordings, minutes, dataset)
-        runs = [_train(tmp, prepared.path, [f"method={m}", "tail=gpd", "calibrate=conformal"],
-                       None, None)["run_dir"] for m in methods]
-        # on the same 80 % of the training vehicles as the others (its calibration unused)
-        direct = _train(tmp, prepared.path, ["method=qr", "quantiles=extreme",
-                                             "calibrate=conformal"], None, None)
+        # every method twice: with a GPD tail (all the training vehicles), and calibrated
+        # (80 % of them train, 20 % calibrate)
+        runs = [_train(tmp, prepared.path, [f"method={m}", extra], None, None)["run_dir"]
+                for extra in ("tail=gpd", "calibrate=conformal") for m in methods]
+        direct = _train(tmp, prepared.path, ["method=qr", "quantiles=extreme"], None, None)
         levels = sorted({*EXTREME, *PAPER_LEVELS})
         out = evaluate(compose("evaluate", [
             f"run=[{','.join(str(r) for r in [*runs, direct['run_dir']])}]",
@@ -44,23 +44,25 @@ def main(recordings: int, minutes: float, dataset: str | None, methods: list[str
         metrics = json.loads((out / "metrics.json").read_text())
         n_train = prepared.manifest["rows"]["train"]
     entries = metrics["methods"]
+    tailed = {str(r) for r in runs[:len(methods)]}
     for e in entries:
-        e["name"] = re.sub(r" \[[^]]*\]", "", e["name"])  # two QR runs: named apart below
+        e["name"] = re.sub(r" \[[^]]*\]", "", e["name"])  # the QR runs: named apart below
         if e["run"] == str(direct["run_dir"]):
-            e["name"] = "QR at the extreme levels" + (f"+{e['variant']}" if e["variant"] else "")
-    entries = [e for e in entries if e["name"] != "QR at the extreme levels+conformal"]
+            e["name"] = "QR at the extreme levels"
     head = "| method | " + " | ".join(f"{a:g}" for a in EXTREME) + " |"
     rule = "|" + " --- |" * (len(EXTREME) + 1)
     paper = "| method | " + " | ".join(f"{a:g}" for a in PAPER_LEVELS) + " |"
     paper_rule = "|" + " --- |" * (len(PAPER_LEVELS) + 1)
-    extreme = [e for e in entries if e["variant"] != "conformal"]
-    pairs = [(e, next((c for c in entries if c["run"] == e["run"]
-                       and c["variant"] == "conformal"), None))
-             for e in entries if e["variant"] is None and e["name"] != "QR at the extreme levels"]
+    extreme = [e for e in entries if e["run"] in tailed or e["run"] == str(direct["run_dir"])]
+    pairs = [(e, next(c for c in entries if c["run"] == e["run"] and c["variant"] == "conformal"))
+             for e in entries if e["variant"] is None and e["run"] not in tailed
+             and e["run"] != str(direct["run_dir"])]
     return "\n".join([
-        f"Known-truth set: {n_train:,} rows in the train split, of which each run trained on 80 %"
-        " of the vehicles (20 % set aside for `calibrate=conformal`); GPD tails fitted on the"
-        " validation split; defaults otherwise. Test split, override rows excluded.", "",
+        f"Known-truth set: {n_train:,} rows in the train split. Each method trained twice: with"
+        " `tail=gpd` (on every training vehicle; the tail fitted on the validation split), and"
+        " with `calibrate=conformal` (80 % of the vehicles train, 20 % calibrate); QR also"
+        " directly at the extreme levels (`quantiles=extreme`). Defaults otherwise; test split,"
+        " override rows excluded.", "",
         "Quantile error to the oracle, mean |q̂ − q| (m/s²), at levels beyond the paper's (–: the"
         " model cannot give the level):", "", head, rule,
         *(markdown_row(e["name"], _cells(e, "quantile_error", EXTREME)) for e in extreme), "",

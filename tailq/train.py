@@ -27,7 +27,7 @@ from tailq.models import (
     save_model,
 )
 from tailq.models.base import pinball_loss
-from tailq.models.conformal import fit_calibration
+from tailq.models.conformal import check_calibration, fit_calibration
 from tailq.models.registry import model_class
 from tailq.models.tails import fit_tails
 from tailq.optim import LevelAdam, make_schedule
@@ -362,6 +362,8 @@ def run(cfg: DictConfig) -> Path:
                                              int(cfg.trainer.seed)))
         calibration = tuple(t[held] for t in train)
         train = tuple(t[~held] for t in train)
+        # Mondrian bins split the rows further: that is checked when they are known
+        check_calibration(len(calibration[0]), cfg.quantiles.levels)
     train, val = _place([train, _tensors(prepared, "val")], device)
     if resume_state is not None:
         return _train_into(run_dir, cfg, model, prepared, train, val, calibration, resume_state)

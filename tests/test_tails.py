@@ -158,6 +158,15 @@ def test_mondrian_calibration_shifts_each_bin_on_its_own():
         model.quantiles(test_s, [0.25])
 
 
+def test_levels_the_calibration_split_cannot_calibrate_are_refused_before_training(
+        tmp_path: Path):
+    data = make_prepared(tmp_path, vehicles=30, rows=10)
+    proc = run_cli("train", f"dataset={data}", "model=dgp", "calibrate=conformal",
+                   "progress=false", f"paths.root={tmp_path}", cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and "cannot calibrate level 0.001" in proc.stderr
+    assert not (tmp_path / "train").exists()  # refused before any run directory
+
+
 @pytest.mark.parametrize("feature_set", ["1d", "2d"])
 def test_tail_and_calibration_from_the_cli_are_scored_next_to_the_model(feature_set: str,
                                                                         tmp_path: Path):

@@ -13,7 +13,27 @@ from torch import Tensor, nn
 from tailq.errors import TailqError
 from tailq.models.base import as_alphas, level_index
 
-__all__ = ["conformal_shift", "fit_calibration", "Conformal"]
+__all__ = ["check_calibration", "conformal_shift", "fit_calibration", "Conformal"]
+
+
+def check_calibration(n: int, levels: Sequence[float]) -> None:
+    """Refuse, before any training, levels that ``n`` calibration rows cannot calibrate.
+
+    Example:
+        >>> check_calibration(1000, [0.001, 0.5, 0.999])
+    """
+    for alpha in levels:
+        _rank(n, float(alpha))
+
+
+def _rank(n: int, alpha: float) -> int:
+    rank = round((n + 1) * alpha, 9)  # no ceil of 90.00000000000001
+    k = math.ceil(rank) if alpha >= 0.5 else math.floor(rank)
+    if not 1 <= k <= n:
+        raise TailqError(f"calibrate=conformal: {n} calibration rows cannot calibrate level"
+                         f" {alpha:g} (it needs at least {math.ceil(1 / min(alpha, 1 - alpha))});"
+                         " raise calibrate.fraction or drop the level")
+    return k
 
 
 def conformal_shift(residuals: np.ndarray, alpha: float) -> float:
@@ -32,14 +52,7 @@ def conformal_shift(residuals: np.ndarray, alpha: float) -> float:
         (90.0, 10.0)
     """
     r = np.sort(np.asarray(residuals, dtype=np.float64))
-    n = len(r)
-    rank = round((n + 1) * alpha, 9)  # no ceil of 90.00000000000001
-    k = math.ceil(rank) if alpha >= 0.5 else math.floor(rank)
-    if not 1 <= k <= n:
-        raise TailqError(f"calibrate=conformal: {n} calibration rows cannot calibrate level"
-                         f" {alpha:g} (it needs at least {math.ceil(1 / min(alpha, 1 - alpha))});"
-                         " raise calibrate.fraction or drop the level")
-    return float(r[k - 1])
+    return float(r[_rank(len(r), alpha) - 1])
 
 
 def _bin_of(values: np.ndarray, edges: Sequence[float]) -> np.ndarray:
