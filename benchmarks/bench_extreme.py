@@ -25,7 +25,8 @@ def _cells(entry: dict, key: str, levels: list[float]) -> list[float | None]:
     return [(entry.get(key) or {}).get(f"{a:g}", {}).get("value") for a in levels]
 
 
-def main(recordings: int, minutes: float, dataset: str | None, methods: list[str]) -> str:
+def main(recordings: int, minutes: float, dataset: str | None, methods: list[str],
+         tail: list[str]) -> str:
     from tailq.evaluation.evaluate import run as evaluate
 
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -33,8 +34,8 @@ def main(recordings: int, minutes: float, dataset: str | None, methods: list[str
         prepared = _prepared(tmp, recordings, minutes, dataset)
         # every method twice: with a GPD tail (all the training vehicles), and calibrated
         # (80 % of them train, 20 % calibrate)
-        runs = [_train(tmp, prepared.path, [f"method={m}", extra], None, None)["run_dir"]
-                for extra in ("tail=gpd", "calibrate=conformal") for m in methods]
+        runs = [_train(tmp, prepared.path, [f"method={m}", *extra], None, None)["run_dir"]
+                for extra in (["tail=gpd", *tail], ["calibrate=conformal"]) for m in methods]
         direct = _train(tmp, prepared.path, ["method=qr", "quantiles=extreme"], None, None)
         levels = sorted({*EXTREME, *PAPER_LEVELS})
         out = evaluate(compose("evaluate", [
@@ -83,7 +84,8 @@ if __name__ == "__main__":
     parser.add_argument("--minutes", type=float, default=15.0)
     parser.add_argument("--dataset", help="a prepared dataset to use instead of generating one")
     parser.add_argument("--methods", nargs="*", default=METHODS)
+    parser.add_argument("--tail", nargs="*", default=[], help="tail.* overrides (less data)")
     args = parser.parse_args()
     with contextlib.redirect_stdout(sys.stderr):  # training logs are not the result
-        result = main(args.recordings, args.minutes, args.dataset, args.methods)
+        result = main(args.recordings, args.minutes, args.dataset, args.methods, args.tail)
     print(result)
