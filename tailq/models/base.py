@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from tailq.models.normalizer import Normalizer
 
 __all__ = ["PAPER_LEVELS", "LEVEL_TOL", "QuantileModel", "pinball_loss", "as_alphas",
-           "level_index"]
+           "level_index", "held_out_quantiles"]
 
 PAPER_LEVELS = (0.001, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 0.999)  # Tee et al., Table I
 # Two levels closer than this are the same level: QR keeps its levels in float32, so a
@@ -58,6 +58,25 @@ def level_index(alpha: float, levels: Sequence[float]) -> int | None:
         (1, None)
     """
     return next((i for i, x in enumerate(levels) if abs(float(x) - alpha) <= LEVEL_TOL), None)
+
+
+@torch.no_grad()
+def held_out_quantiles(model: Any, s: Tensor, a: Tensor, levels: Sequence[float],
+                       batch: int = 65_536) -> Tensor:
+    """A fitted model's quantiles (N, L, D) at ``levels`` on rows ``(s, a)`` in batches on the
+    model's device, float64 on the host; dim j > 0 given the true actions before it.
+
+    Example:
+        >>> class Zero(nn.Module):
+        ...     def quantiles(self, s, alphas, a_cond=None):
+        ...         return torch.zeros(len(s), len(alphas), 1)
+        >>> held_out_quantiles(Zero(), torch.zeros(3, 5), torch.zeros(3, 1), [0.5]).shape
+        torch.Size([3, 1, 1])
+    """
+    device = next(iter(model.parameters()), torch.empty(0)).device
+    return torch.cat([model.quantiles(s[i:i + batch].to(device), levels,
+                                      a_cond=a[i:i + batch].to(device)).double().cpu()
+                      for i in range(0, len(s), batch)])
 
 
 class QuantileModel(nn.Module):

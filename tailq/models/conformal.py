@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from tailq.errors import TailqError
-from tailq.models.base import as_alphas, level_index
+from tailq.models.base import as_alphas, held_out_quantiles, level_index
 
 __all__ = ["check_calibration", "conformal_shift", "fit_calibration", "Conformal"]
 
@@ -71,10 +71,7 @@ def fit_calibration(model: Any, s: Tensor, a: Tensor, levels: Sequence[float],
         The calibration as :class:`Conformal` takes it (JSON-ready).
     """
     levels = sorted(float(x) for x in levels)
-    device = next(iter(model.parameters()), torch.empty(0)).device
-    q = torch.cat([model.quantiles(s[i:i + batch].to(device), levels,
-                                   a_cond=a[i:i + batch].to(device)).double().cpu()
-                   for i in range(0, len(s), batch)]).numpy()  # (N, L, D)
+    q = held_out_quantiles(model, s, a, levels, batch).numpy()  # (N, L, D)
     r = a.double().numpy()[:, None, :] - q  # (N, L, D) m/s^2
     edges: list[float] = []
     group = np.zeros(len(s), dtype=np.int64)

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from tailq.errors import TailqError
-from tailq.models.base import as_alphas, level_index
+from tailq.models.base import as_alphas, held_out_quantiles, level_index
 
 __all__ = ["fit_gpd", "gpd_quantile", "fit_tails", "GPDTail"]
 
@@ -103,10 +103,7 @@ def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inne
         if fixed is not None and level_index(level, fixed) is None:
             raise TailqError(f"tail=gpd: level {level:g} is not among the model's trained levels"
                              f" {fixed}; set tail.lower/inner/upper to trained levels")
-    device = next(iter(model.parameters()), torch.empty(0)).device
-    q = torch.cat([model.quantiles(s[i:i + batch].to(device), anchors,
-                                   a_cond=a[i:i + batch].to(device)).double().cpu()
-                   for i in range(0, len(s), batch)])  # (N, 4, D)
+    q = held_out_quantiles(model, s, a, anchors, batch)  # (N, 4, D)
     a = a.double().cpu()
     dims = []
     for j in range(a.shape[1]):
@@ -168,12 +165,13 @@ class GPDTail(nn.Module):
         anchors = [self.lower, self.inner, 1 - self.inner, self.upper]
         n, d = len(s), self.n_actions
         out = torch.empty(n, len(alphas), d, dtype=s.dtype, device=s.device)
+        # the anchors depend on the level only where later dims follow this level's earlier ones
+        chained = a_cond is None and d > 1
+        fixed = None if chained else self.base.quantiles(s, anchors, a_cond=a_cond)  # (N, 4, D)
         for k, alpha in enumerate(alphas.tolist()):
-            cond = a_cond
-            if a_cond is None and d > 1:  # condition later dims on this level's earlier ones
-                cond = torch.zeros(n, d, dtype=s.dtype, device=s.device)
+            cond = torch.zeros(n, d, dtype=s.dtype, device=s.device) if chained else a_cond
             for j in range(d):
-                q = self.base.quantiles(s, anchors, a_cond=cond)[:, :, j]  # (N, 4)
+                q = (self.base.quantiles(s, anchors, a_cond=cond) if chained else fixed)[:, :, j]
                 # a crossing base (negative spread) gets a flat tail, never a decreasing one
                 if alpha > self.upper:
                     side = self.params["dims"][j]["upper"]
@@ -185,7 +183,7 @@ class GPDTail(nn.Module):
                     spread = (q[:, 1] - q[:, 0]).clamp_min(0)
                     p = torch.tensor(alpha / self.lower, dtype=torch.float64)
                     out[:, k, j] = q[:, 0] - gpd_quantile(p, side["xi"], side["beta"] * spread)
-                if a_cond is None and d > 1 and j + 1 < d:
+                if chained and j + 1 < d:
                     cond = cond.clone()
                     cond[:, j] = out[:, k, j]
         return out
