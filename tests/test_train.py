@@ -138,6 +138,8 @@ def test_a_run_saved_before_the_schedule_keys_resumes_on_its_plateau_schedule(tm
 def test_resume_with_a_lower_lr_scales_the_rates(schedule: str, tmp_path: Path):
     run_dir = _train(tmp_path, "model=dgp", f"trainer.schedule={schedule}", "trainer.epochs=3")
     before = torch.load(run_dir / "last.pt", weights_only=True)["optim"]["param_groups"][0]["lr"]
+    if schedule == "onecycle":  # stepped every batch, the cycle ends at 1 % of the rate
+        assert before == pytest.approx(0.01 * 3e-3)
     run_cli("train", f"resume={run_dir}", "trainer.epochs=4", "trainer.lr=1e-4", cwd=tmp_path)
     state = torch.load(run_dir / "last.pt", weights_only=True)
     after = state["optim"]["param_groups"][0]["lr"]
