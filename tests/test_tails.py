@@ -190,3 +190,12 @@ def test_tail_and_calibration_from_the_cli_are_scored_next_to_the_model(feature_
     assert set(by_name["DGP+conformal"]["pinball"]) == {"0.01", "0.99"}
     table = (out / "table.md").read_text()
     assert table.index("| DGP |") < table.index("| DGP+GPD |") < table.index("| DGP+conformal |")
+    for key, drop in (("tail", "dims"), ("calibration", "shifts")):  # a damaged summary.json
+        broken = json.loads((run / "summary.json").read_text())
+        del broken[key][drop]
+        (run / "summary.json").write_text(json.dumps({**summary, key: broken[key]}))
+        proc = run_cli("evaluate", f"run={run}", "progress=false", f"paths.root={tmp_path / key}",
+                       cwd=tmp_path, check=False)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+        assert f'summary.json: "{key}" is not' in proc.stderr
+        assert not (tmp_path / key).exists()

@@ -114,7 +114,12 @@ def _variants(method: Method) -> list[Method]:
         if params:
             summary = {**method.summary, "name": f"{method.name}+{suffix}", "variant": suffix,
                        "table_rank": None if rank is None else [*rank, k + 1]}
-            out.append(Method(summary["name"], wrap(params).eval(), method.run, summary))
+            try:
+                model = wrap(params).eval()
+            except ValueError as err:
+                raise TailqError(f"{method.run / 'summary.json'}: \"{key}\" is {err}; train"
+                                 " the run again") from None
+            out.append(Method(summary["name"], model, method.run, summary))
     return out
 
 

@@ -101,9 +101,19 @@ class Conformal(nn.Module):
         super().__init__()
         self.base, self.params = base, params
         self.kind, self.n_actions = base.kind, base.n_actions
-        self.levels = [float(x) for x in params["levels"]]
-        self.register_buffer("shifts", torch.tensor(params["shifts"], dtype=torch.float64))
-        self.by = None if params.get("by") is None else list(feature_names).index(params["by"])
+        try:
+            self.levels = [float(x) for x in params["levels"]]
+            shifts = torch.tensor(params["shifts"], dtype=torch.float64)  # (G, L, D)
+            self.by = None if params.get("by") is None else list(feature_names).index(
+                params["by"])
+            groups = len(params["edges"]) + 1
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"not a conformal calibration ({type(err).__name__}: {err})"
+                             ) from None
+        if shifts.shape != (groups, len(self.levels), base.n_actions):
+            raise ValueError(f"conformal shifts of shape {tuple(shifts.shape)}, expected"
+                             f" {(groups, len(self.levels), base.n_actions)}")
+        self.register_buffer("shifts", shifts)
 
     @property
     def fixed_levels(self) -> list[float]:

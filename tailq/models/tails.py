@@ -143,9 +143,17 @@ class GPDTail(nn.Module):
 
     def __init__(self, base: nn.Module, params: dict) -> None:
         super().__init__()
+        try:
+            self.lower, self.inner, self.upper = (float(params[k]) for k in ("lower", "inner",
+                                                                              "upper"))
+            sides = [(float(d[k]["xi"]), float(d[k]["beta"])) for d in params["dims"]
+                     for k in ("lower", "upper")]
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"not GPD tail parameters ({type(err).__name__}: {err})") from None
+        if len(params["dims"]) != base.n_actions or not all(b > 0 for _, b in sides):
+            raise ValueError(f"not GPD tail parameters for {base.n_actions} action dims with"
+                             " positive scales")
         self.base, self.params = base, params
-        self.lower, self.inner, self.upper = (float(params[k]) for k in ("lower", "inner",
-                                                                          "upper"))
         self.kind, self.n_actions = base.kind, base.n_actions
 
     @property
