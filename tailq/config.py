@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from omegaconf import MISSING, DictConfig
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from tailq.data.formats import FORMATS
 from tailq.data.options import SyntheticDataConfig, generated_format
@@ -18,7 +18,9 @@ from tailq.models import MODELS, QuantileModel
 from tailq.models.base import PAPER_LEVELS
 from tailq.models.registry import init_parameters
 from tailq.models.transforms import TRANSFORMERS, Transformer
-from tailq.rollout.policies import IDM_DEFAULTS
+from tailq.rollout.dynamics import ACCEL_RANGE
+from tailq.rollout.ego import IDM_DEFAULTS
+from tailq.rollout.platoon import LEADERS
 from tailq.validate import (
     at_least,
     between,
@@ -306,13 +308,23 @@ class ReportConfig(_ScoringConfig):
 
 
 @dataclass
+class LeaderEventConfig:
+    start: float = field(default=MISSING, metadata=rule(at_least(0)))  # s after the start
+    duration: float = field(default=MISSING, metadata=rule(positive))  # s
+    # m/s^2, held over the event (e.g. -6: a hard brake)
+    accel: float = field(default=MISSING, metadata=rule(between(*ACCEL_RANGE)))
+
+
+@dataclass
 class RolloutSection:
     # batched | highway_env (the reference, one rollout at a time)
     engine: str = field(default="batched", metadata=rule(one_of("batched", "highway_env")))
     # model (the run's quantile model) | idm (the baseline only)
     policy: str = field(default="model", metadata=rule(one_of("model", "idm")))
-    # fixed (constant alphas) | sample (alpha ~ U(0,1) per step) | both
-    mode: str = field(default="both", metadata=rule(one_of("fixed", "sample", "both")))
+    # fixed (constant alphas) | sample (alpha ~ U(0,1) per step) | both | process (each
+    # driver's level an AR(1) process around each of alphas, with rho and style; + sample)
+    mode: str = field(default="both", metadata=rule(one_of("fixed", "sample", "both",
+                                                           "process")))
     alphas: list[float] = field(default_factory=lambda: [0.5, 0.75, 0.95, 0.99],
                                 metadata=rule(levels))
     samples: int = field(default=32, metadata=rule(at_least(1)))  # sampled rollouts per scenario
@@ -325,6 +337,38 @@ class RolloutSection:
     # DHW/acceleration figures for the first scenarios
     plot_scenarios: int = field(default=3, metadata=rule(at_least(0)))
     tag: str | None = None  # run directory tag; null = <model>-<policy>-<mode>
+    # learned (or IDM) followers in a line behind the head vehicle, each observing the one ahead
+    followers: int = field(default=1, metadata=rule(at_least(0)))
+    # process mode: persistence per step of each driver's level (AR(1) in normal scores;
+    # 0 = independent levels, 1 = a constant level per driver)
+    rho: float = field(default=0.9, metadata=rule(between(0, 1)))
+    # process mode: share of the level's normal-score variance that is a per-driver constant
+    style: float = field(default=0.0, metadata=rule(between(0, 1)))
+    # the vehicle under test, <module>:<Class> with act(v, gap, v_lead) (tailq.rollout.ego)
+    ego: str | None = None
+    ego_params: dict[str, Any] = field(default_factory=dict)  # its constructor's arguments
+    # leader: first behind the head, ahead of the followers; follower: behind them
+    ego_position: str = field(default="follower", metadata=rule(one_of("leader", "follower")))
+    # the head vehicle: log (replayed) | scripted (the logged initial speed held); events
+    # take over from their first start either way
+    leader: str = field(default="log", metadata=rule(one_of(*LEADERS)))
+    events: list[LeaderEventConfig] = field(default_factory=list)
+    bootstrap: int = field(default=500, metadata=rule(at_least(0)))  # CI resamples of scenarios
+
+    @staticmethod
+    def cross_check(node: DictConfig) -> list[tuple[str, str]]:
+        problems = []
+        if node.followers == 0 and (node.ego is None or node.ego_position == "leader"):
+            problems.append(("followers", "must be >= 1 unless a vehicle under test follows"
+                             " ({prefix}ego=<module:Class> {prefix}ego_position=follower)"))
+        for i, e in enumerate(node.events):
+            if not OmegaConf.is_missing(e, "start") and e.start >= node.duration:
+                problems.append(("events", f"event {i} starts at {e.start} s, not within"
+                                 f" {{prefix}}duration={node.duration} s"))
+        if node.policy == "idm" and node.mode not in ("fixed", "both"):
+            problems.append(("mode", "the IDM baseline has no levels; use"
+                             " {prefix}policy=model"))
+        return problems
 
 
 @dataclass

@@ -119,8 +119,12 @@ def _show(value: Any) -> str:
 
 
 def _walk(node: Any, prefix: str) -> Iterable[tuple[str, Any, Rule]]:
-    from omegaconf import DictConfig, OmegaConf
+    from omegaconf import DictConfig, ListConfig, OmegaConf
 
+    if isinstance(node, ListConfig):  # items of a list of structured configs: key[i].field
+        for i in range(len(node)):
+            yield from _walk(node[i], f"{prefix[:-1]}[{i}].")
+        return
     if not isinstance(node, DictConfig):
         return
     schema = OmegaConf.get_type(node)

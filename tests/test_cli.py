@@ -94,7 +94,8 @@ def test_defaults_come_from_the_objects_that_use_them():
     from tailq.data.synthetic.traffic import SIM_DEFAULTS
     from tailq.evaluation.plan import Settings
     from tailq.models.base import PAPER_LEVELS
-    from tailq.rollout.policies import IDM_DEFAULTS, IDMPolicy
+    from tailq.rollout.ego import IDM, IDM_DEFAULTS
+    from tailq.rollout.policies import IDMPolicy
 
     data = compose("prepare", []).data
     assert SampleFilters.from_config(data) == SampleFilters()
@@ -107,7 +108,7 @@ def test_defaults_come_from_the_objects_that_use_them():
     assert list(evaluate.levels) == list(PAPER_LEVELS)
     idm = compose("rollout", ["run=x"]).rollout.idm
     assert dict(idm) == IDM_DEFAULTS
-    assert IDMPolicy(**idm) == IDMPolicy()
+    assert IDMPolicy(**idm).ego == IDM()
     assert dict(compose("synth", ["out=x"]).params) == {**DEFAULT_PARAMS, **SIM_DEFAULTS}
 
 

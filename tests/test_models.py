@@ -108,6 +108,19 @@ def test_contract(case: str, tmp_path):
     if not isinstance(model, QR) or model.noncrossing:
         assert (q.diff(dim=1) >= 0).all(), "quantiles must not decrease in alpha"
 
+    # per-row levels: the trained levels give exactly quantiles(); monotone in u for every model
+    # (QR sorts crossed levels before interpolating)
+    pick = torch.arange(64) % len(ALPHAS)
+    u = torch.tensor(ALPHAS)[pick, None].expand(64, d)
+    at = model.quantiles_at(s, u, a_cond=a)
+    assert at.shape == (64, d)
+    sorted_q = q.sort(dim=1).values if isinstance(model, QR) else q
+    torch.testing.assert_close(at, sorted_q[torch.arange(64), pick], atol=1e-5, rtol=1e-5)
+    grid = torch.linspace(0.0005, 0.9995, 41)
+    rep = model.quantiles_at(s[:8].repeat_interleave(41, 0), grid.repeat(8)[:, None].expand(-1, d),
+                             a_cond=a[:8].repeat_interleave(41, 0)).reshape(8, 41, d)
+    assert (rep.diff(dim=1) >= -1e-6).all(), "quantiles_at must not decrease in u"
+
     json.dumps(model.config())
     path = save_model(model, tmp_path / "model.pt")
     assert [p.name for p in tmp_path.iterdir()] == ["model.pt"]  # no temporary file left

@@ -100,7 +100,7 @@ def test_replay_is_exact(scenarios):
         assert leader.position[0] + ll / 2 == pytest.approx(scenarios.leader_front[i, k], abs=1e-9)
         assert leader.speed == scenarios.leader_v[i, k]
         if k < scenarios.steps:
-            env.step(to_action(np.array([-1.0])))  # the follower's action never moves the leader
+            env.step((to_action(np.array([-1.0])),))  # the follower's action never moves the leader
 
 
 @pytest.mark.parametrize("simulate", ENGINES)
@@ -150,11 +150,12 @@ def test_idm_keeps_a_safe_gap(scenarios):
 
 
 def test_final_quantile_metrics_on_known_ranks(edge_pair):
-    finals = pd.DataFrame({"scenario": 0, "s_final": np.arange(100.0), "collided": False})
-    fixed = pd.DataFrame({"scenario": [0], "alpha": [0.9], "s_final": [94.5]})
+    finals = pd.DataFrame({"scenario": 0, "vehicle": 1, "s_final": np.arange(100.0),
+                           "collided": False})
+    fixed = pd.DataFrame({"scenario": [0], "vehicle": 1, "alpha": [0.9], "s_final": [94.5]})
     sc = copy.deepcopy(edge_pair)
     sc.follower_front[0, -1] = 24.5
-    out = final_quantile_metrics(finals, fixed, sc, [0.9])
+    out = final_quantile_metrics(finals, {"fixed": fixed}, sc, [0.9])
     assert out["log_rank_mean"] == pytest.approx(0.25)
     # the log (24.5) lies below the samples' 0.9-quantile (89.1): the loss is (1 - 0.9) * 64.6
     assert out["quantile_fde"]["0.9"] == pytest.approx(0.1 * (89.1 - 24.5))
@@ -191,8 +192,9 @@ def test_cli_end_to_end(trained, tmp_path):
                  "figures/summary.png", "figures/scenario_000.png"):
         assert (out / name).is_file(), name
     traj = pd.read_parquet(out / "trajectories.parquet")
-    assert list(traj.columns) == ["scenario", "policy", "alpha", "sample", "step", "t",
-                                  "s_follower", "v", "a", "dhw", "thw", "ttc_inv", "collided"]
+    assert list(traj.columns) == ["scenario", "policy", "alpha", "sample", "vehicle", "driver",
+                                  "step", "t", "s_follower", "v", "a", "dhw", "thw", "ttc_inv",
+                                  "collided"]
     assert set(traj["policy"]) == {"QR", "QR-sampled", "IDM", "log"}
     metrics = json.loads((out / "metrics.json").read_text())
     assert {r["alpha"] for r in metrics["summary"] if r["policy"] == "QR"} == {

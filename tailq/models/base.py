@@ -148,6 +148,19 @@ class QuantileModel(nn.Module):
         """Actions (m/s²) drawn from the model, with shape :math:`(N, n, D)`."""
         raise NotImplementedError
 
+    def quantiles_at(self, s: Tensor, u: Tensor, a_cond: Tensor | None = None) -> Tensor:
+        """The conditional quantiles (m/s²) of each row at its own levels, shape :math:`(N, D)`.
+
+        What a rollout needs when every driver sits at a level of its own (an α process):
+        :meth:`quantiles` at N distinct levels would cost N² evaluations.
+
+        Arguments:
+            s: The states, with shape :math:`(N, F)`.
+            u: The levels in (0, 1), with shape :math:`(N, D)`.
+            a_cond: As in :meth:`quantiles`.
+        """
+        raise NotImplementedError
+
     @property
     def fixed_levels(self) -> list[float] | None:
         """The only levels the model can predict (sorted), or None when it predicts any level."""

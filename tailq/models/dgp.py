@@ -76,6 +76,10 @@ class DGP(QuantileModel):
         x = mu[:, None] + log_sigma.exp()[:, None] * z  # (N, L, D)
         return self.norm.physical_actions(x)
 
+    def quantiles_at(self, s: Tensor, u: Tensor, a_cond: Tensor | None = None) -> Tensor:
+        mu, log_sigma = self.gaussian(s)
+        return self.norm.physical_actions(mu + log_sigma.exp() * torch.special.ndtri(u))
+
     def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
         mu, log_sigma = self.gaussian(s)
         eps = torch.randn(s.shape[0], n, self.n_actions, generator=generator,

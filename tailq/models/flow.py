@@ -190,6 +190,11 @@ class FlowModel(QuantileModel):
         x = self.normalised_quantiles(s, levels, self._condition(s, a_cond))
         return self.norm.physical_actions(x)
 
+    def quantiles_at(self, s: Tensor, u: Tensor, a_cond: Tensor | None = None) -> Tensor:
+        self._check(s)
+        x = self.normalised_quantiles(s, u[:, None], self._condition(s, a_cond))  # (N, 1, D)
+        return self.norm.physical_actions(x[:, 0])
+
     def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
         self._check(s)
         rows = s.shape[0]

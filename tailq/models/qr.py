@@ -192,6 +192,18 @@ class QR(QuantileModel):
         q = self._levels_normalised(s, self._condition(s, a_cond))
         return self.norm.physical_actions(q[:, index])
 
+    def quantiles_at(self, s: Tensor, u: Tensor, a_cond: Tensor | None = None) -> Tensor:
+        """Quantiles (N, D) at per-row levels ``u`` (N, D), interpolated linearly in α between
+        the trained levels after sorting them (monotone rearrangement): the quantile function
+        that :meth:`sample` inverts, flat beyond the outer levels."""
+        self._check(s)
+        s_n, x_cond = self.norm.features(s), self._condition(s, a_cond)
+        q = torch.stack([
+            self._interpolate(self._dim_levels(j, s_n, x_cond).sort(-1).values,
+                              u[:, j : j + 1].to(s.dtype))[:, 0]
+            for j in range(self.n_actions)], -1)  # (N, D)
+        return self.norm.physical_actions(q)
+
     def _interpolate(self, q: Tensor, u: Tensor) -> Tensor:
         """Piecewise-linear quantile function through sorted (N, L) knots, at u (N, n)."""
         levels = self.levels

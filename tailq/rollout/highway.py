@@ -1,8 +1,8 @@
-"""highway-env reference engine: a straight one-lane road, a log-replay leader, one follower."""
+"""highway-env reference engine: a straight one-lane road, a log-replay leader, a platoon."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from highway_env.envs.common.abstract import AbstractEnv
@@ -13,11 +13,13 @@ from tailq.data.features import FEATURE_SETS
 from tailq.rollout.dynamics import (
     ACCEL_RANGE,
     SPEED_RANGE,
+    Observation,
     limit_acceleration,
     net_gap,
     observe,
     to_action,
 )
+from tailq.rollout.platoon import as_drivers, driver_groups, start_state
 from tailq.rollout.policies import Policy
 from tailq.rollout.scenarios import Scenarios
 from tailq.rollout.trajectories import Recorder, Rollouts
@@ -48,7 +50,7 @@ class ReplayVehicle(Vehicle):
 
 
 class FollowerVehicle(Vehicle):
-    """The controlled follower with the logged length; not solid, so a collision is flagged
+    """A controlled vehicle with its own length; not solid, so a collision is flagged
     (``hit``) without highway-env's impact push, which would move it before the gap closes."""
 
     def __init__(self, road: Road, centre: float, speed: float, length: float):
@@ -58,11 +60,13 @@ class FollowerVehicle(Vehicle):
 
 
 class FollowingEnv(AbstractEnv):
-    """One follower behind a log-replay leader, longitudinal continuous control only.
+    """M controlled vehicles in a line behind a log-replay leader, longitudinal control only.
 
     ``config["scenario"]``: ``leader_centre`` and ``leader_speed`` (K+1,), ``leader_length``,
-    ``follower_centre``, ``follower_speed``, ``follower_length``. The action range and the
-    follower's speed range are widened (see :mod:`tailq.rollout.dynamics`).
+    and ``follower_centre``, ``follower_speed``, ``follower_length``, each a number (one
+    follower) or (M,) front to back. Actions are tuples of M ``ContinuousAction`` arrays
+    (``MultiAgentAction``). The action range and the speed range are widened (see
+    :mod:`tailq.rollout.dynamics`).
     """
 
     @classmethod
@@ -71,8 +75,9 @@ class FollowingEnv(AbstractEnv):
         config.update({
             "observation": {"type": "Kinematics", "vehicles_count": 2, "absolute": True,
                             "normalize": False, "features": ["presence", "x", "vx"]},
-            "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": False,
-                       "acceleration_range": ACCEL_RANGE, "speed_range": SPEED_RANGE},
+            "action": {"type": "MultiAgentAction", "action_config": {
+                "type": "ContinuousAction", "longitudinal": True, "lateral": False,
+                "acceleration_range": ACCEL_RANGE, "speed_range": SPEED_RANGE}},
             "simulation_frequency": 25,  # Hz, set to the data's frame rate
             "policy_frequency": 25,  # Hz, one action per frame
             "scenario": None,
@@ -81,70 +86,101 @@ class FollowingEnv(AbstractEnv):
 
     def _reset(self) -> None:
         sc = self.config["scenario"]
-        length = float(np.max(sc["leader_centre"]) - sc["follower_centre"]) + 1000.0  # m
+        centres = np.atleast_1d(np.asarray(sc["follower_centre"], dtype=np.float64))  # (M,)
+        speeds = np.broadcast_to(np.asarray(sc["follower_speed"], np.float64), centres.shape)
+        lengths = np.broadcast_to(np.asarray(sc["follower_length"], np.float64), centres.shape)
+        start = float(centres.min()) - 100.0  # m
+        length = float(np.max(sc["leader_centre"]) - start) + 1000.0  # m
         self.road = Road(network=RoadNetwork.straight_road_network(
-            lanes=1, start=float(sc["follower_centre"]) - 100.0, length=length + 100.0,
-            speed_limit=None), np_random=self.np_random, record_history=False)
-        self.vehicle = FollowerVehicle(self.road, sc["follower_centre"], sc["follower_speed"],
-                                       sc["follower_length"])
+            lanes=1, start=start, length=length, speed_limit=None), np_random=self.np_random,
+            record_history=False)
+        self.controlled_vehicles = [FollowerVehicle(self.road, c, v, n)
+                                    for c, v, n in zip(centres, speeds, lengths, strict=True)]
         self.leader = ReplayVehicle(self.road, sc["leader_centre"], sc["leader_speed"],
                                     sc["leader_length"])
-        self.road.vehicles += [self.vehicle, self.leader]
+        self.road.vehicles += [*self.controlled_vehicles, self.leader]
 
     def _reward(self, action) -> float:
         return 0.0
 
     def _is_terminated(self) -> bool:
-        return bool(self.vehicle.hit)
+        return False  # the engine ends each vehicle's episode itself (see simulate_highway)
 
     def _is_truncated(self) -> bool:
         return self.leader.k >= len(self.leader.centre) - 1
 
 
 def simulate_highway(
-    sc: Scenarios, policy: Policy, scenario: np.ndarray, *, feature_set: str = "1d",
-    alpha: np.ndarray | None = None, sample: np.ndarray | None = None,
-    on_step: Callable[[int], None] | None = None,
+    sc: Scenarios, drivers: Policy | Sequence[Policy], scenario: np.ndarray, *,
+    feature_set: str = "1d", alpha: np.ndarray | None = None, sample: np.ndarray | None = None,
+    name: str | None = None, on_step: Callable[[int], None] | None = None,
 ) -> Rollouts:
-    """Roll out ``policy`` one rollout at a time in :class:`FollowingEnv` (the reference).
+    """Roll out the platoon one rollout at a time in :class:`FollowingEnv` (the reference).
 
-    Same arguments and result as :func:`tailq.rollout.batched.simulate_batched`. A collision is
-    the net gap reaching zero or highway-env's own polygon check (``hit``); it ends the rollout.
+    Same arguments and result as :func:`tailq.rollout.batched.simulate_batched`. A vehicle
+    collides when its net gap reaches zero or highway-env's polygon check (``_is_colliding``)
+    finds it overlapping the vehicle ahead; that ends its episode and those of the vehicles
+    behind it, which leave the road.
     """
+    drivers = as_drivers(drivers)
     scenario = np.asarray(scenario, dtype=np.int64)
-    dt, names = sc.dt, FEATURE_SETS[feature_set]
-    rec = Recorder(policy.name, scenario, alpha, sample, sc.steps, dt)
-    env = None
+    m, dt, names = len(drivers), sc.dt, FEATURE_SETS[feature_set]
+    rec = Recorder(name or drivers[0].name, scenario, alpha, sample, sc.steps, dt,
+                   [d.name for d in drivers])
+    front, speed, lengths = start_state(sc, scenario, m)  # (R, M)
+    groups, env = driver_groups(drivers), None
     for r, i in enumerate(scenario):
-        lf, ll = float(sc.follower_length[i]), float(sc.leader_length[i])
+        ll, lf = float(sc.leader_length[i]), lengths[r]
         config = {"scenario": {
             "leader_centre": sc.leader_front[i] - ll / 2, "leader_speed": sc.leader_v[i],
-            "leader_length": ll, "follower_centre": sc.follower_front[i, 0] - lf / 2,
-            "follower_speed": sc.follower_v[i, 0], "follower_length": lf}}
+            "leader_length": ll, "follower_centre": front[r] - lf / 2,
+            "follower_speed": speed[r], "follower_length": lf}}
         if env is None:  # the constructor resets once already
             env = FollowingEnv(config | {"simulation_frequency": sc.frame_rate,
                                          "policy_frequency": sc.frame_rate})
         else:
             env.reset(options={"config": config})
-        ego, leader = env.unwrapped.vehicle, env.unwrapped.leader
-        row = np.array([r])
-        lanes = ((sc.lanes_left[i:i + 1], sc.lanes_right[i:i + 1]) if feature_set == "2d"
-                 else (None, None))
+        cars = env.unwrapped.controlled_vehicles
+        ahead = [env.unwrapped.leader, *cars[:-1]]
+        lanes = ((np.full(m, sc.lanes_left[i]), np.full(m, sc.lanes_right[i]))
+                 if feature_set == "2d" else (None, None))
+        alive = np.ones(m, dtype=bool)
+        agents = r * m + np.arange(m)  # (M,) rows of this rollout's vehicles
         for k in range(sc.steps + 1):
-            gap = net_gap(np.array([leader.position[0]]), np.array([ll]),
-                          np.array([ego.position[0]]), np.array([lf]))
-            obs = observe(row, k, gap, np.array([ego.speed]), np.array([leader.speed]),
-                          np.array([ll]), sc.dhw_definition, feature_set, *lanes)
-            collided = bool(gap[0] <= 0 or ego.hit)
-            rec.state(row, k, ego.position[0] + lf / 2, ego.speed, obs.features, names,
-                      np.array([collided]))
-            if collided or k == sc.steps:
+            x = np.array([c.position[0] for c in cars])  # (M,) centres, m
+            x_ahead = np.array([c.position[0] for c in ahead])
+            ll_ahead = np.array([c.LENGTH for c in ahead])
+            gap = net_gap(x_ahead, ll_ahead, x, lf)
+            v = np.array([c.speed for c in cars])
+            v_ahead = np.array([c.speed for c in ahead])
+            live = np.flatnonzero(alive)
+            obs = observe(agents[live], k, gap[live], v[live], v_ahead[live], ll_ahead[live],
+                          sc.dhw_definition, feature_set,
+                          *(None if a is None else a[live] for a in lanes))
+            collided = np.array([alive[j] and bool(gap[j] <= 0 or cars[j]._is_colliding(
+                ahead[j], 0)[0]) for j in range(m)])
+            rec.state(agents[live], k, x[live] + lf[live] / 2, v[live], obs.features, names,
+                      collided[live])
+            ended = alive & np.logical_or.accumulate(collided)
+            for j in np.flatnonzero(ended):
+                env.unwrapped.road.vehicles.remove(cars[j])
+            alive &= ~ended
+            if k == sc.steps or not alive.any():
                 break
-            a = limit_acceleration(policy.act(obs), obs.v, dt)
-            env.step(to_action(a))
-            rec.action(row, k, ego.action["acceleration"])  # after highway-env's clip_actions
+            a = np.zeros(m)  # m/s^2; vehicles off the road take no action
+            for policy, positions in groups:
+                sel = np.flatnonzero(np.isin(live, positions) & alive[live])
+                if len(sel):
+                    sub = Observation(rows=obs.rows[sel], step=k, features=obs.features[sel],
+                                      gap=obs.gap[sel], v=obs.v[sel], v_lead=obs.v_lead[sel])
+                    a[live[sel]] = limit_acceleration(policy.act(sub), sub.v, dt)
+            env.step(tuple(to_action(a[j : j + 1]) for j in range(m)))
+            acting = np.flatnonzero(alive)
+            # after highway-env's clip_actions
+            rec.action(agents[acting], k, np.array([cars[j].action["acceleration"]
+                                                    for j in acting]))
             if on_step is not None:
-                on_step(1)
+                on_step(len(acting))
     if env is not None:
         env.close()
     return rec.out

@@ -15,35 +15,71 @@ THW_LOW = 0.5  # s, the time headway below which a follower counts as tailgating
 
 
 def rollout_metrics(ro: Rollouts, sc: Scenarios) -> pd.DataFrame:
-    """One row per rollout: ``collided``, ``min_dhw`` (m), ``min_ttc`` (s, closing steps only,
-    NaN if never closing), ``thw_low_share`` (share of reached steps with THW < 0.5 s),
-    ``ade``/``fde`` (m, follower front vs the log; FDE NaN after a collision) and
-    ``s_final`` (m, NaN after a collision).
+    """One row per vehicle of each rollout: ``collided``, ``min_dhw`` (m), ``min_ttc`` (s,
+    closing steps only, NaN if never closing), ``thw_low_share`` (share of reached steps with
+    THW < 0.5 s), ``ade``/``fde`` (m, front vs the logged follower's; vehicle 1 only, FDE NaN
+    after a collision), ``s_final`` (m, NaN if the episode ended early), and the string
+    stability against the vehicle ahead (the head for vehicle 1) over the steps this vehicle
+    reached: ``peak_decel`` (m/s^2), ``speed_dev`` (m/s·√s, the L2 norm of v(t) - v(0)) and
+    their ratios to the vehicle ahead's, ``peak_decel_ratio`` and ``speed_dev_ratio``.
     """
-    valid = ro.valid  # (R, K+1)
-    log_s = sc.follower_front[ro.scenario]  # (R, K+1)
-    err = np.abs(ro.s - log_s)  # (R, K+1), NaN where not reached
+    valid = ro.valid  # (A, K+1)
+    log_s = sc.follower_front[ro.scenario]  # (A, K+1)
+    err = np.abs(ro.s - log_s)  # (A, K+1), NaN where not reached
     closing = np.where(valid & (ro.ttc_inv > 0), ro.ttc_inv, np.nan)
     with np.errstate(all="ignore"):
         max_closing = np.nanmax(np.where(np.isnan(closing), -np.inf, closing), axis=1)
         min_ttc = np.where(max_closing > 0, 1.0 / max_closing, np.nan)
     reached = valid.sum(axis=1)
     crashed = ro.crashed
-    s_final = np.where(crashed, np.nan, ro.s[:, -1])
+    first = ro.vehicle == 1
+    full = valid[:, -1]
+    stability = _string_stability(ro, sc)
     return pd.DataFrame({
         "scenario": ro.scenario.astype(np.int32),
         "policy": ro.policy,
         "alpha": ro.alpha,
         "sample": ro.sample.astype(np.int32),
+        "vehicle": ro.vehicle.astype(np.int16),
+        "driver": ro.driver,
         "collided": crashed,
         "steps_reached": reached.astype(np.int32),
         "min_dhw": np.nanmin(ro.dhw, axis=1),
         "min_ttc": min_ttc,
         "thw_low_share": np.nansum(np.where(valid, ro.thw < THW_LOW, 0.0), axis=1) / reached,
-        "ade": np.nansum(err[:, 1:], axis=1) / np.maximum(reached - 1, 1),
-        "fde": np.where(crashed, np.nan, err[:, -1]),
-        "s_final": s_final,
+        "ade": np.where(first, np.nansum(err[:, 1:], axis=1) / np.maximum(reached - 1, 1),
+                        np.nan),
+        "fde": np.where(first & full, err[:, -1], np.nan),
+        "s_final": np.where(full, ro.s[:, -1], np.nan),
+        **stability,
     })
+
+
+def _string_stability(ro: Rollouts, sc: Scenarios) -> dict[str, np.ndarray]:
+    """Peak deceleration and speed-deviation norm of each vehicle and of the one ahead."""
+    valid = ro.valid  # (A, K+1)
+    head_v = sc.leader_v[ro.scenario]  # (A, K+1)
+    head_a = np.diff(head_v, axis=1) / ro.dt  # (A, K)
+    # the vehicle ahead of row i is row i - 1 within a rollout, the head for vehicle 1
+    prev = np.maximum(np.arange(len(ro.vehicle)) - 1, 0)
+    first = (ro.vehicle == 1)[:, None]
+    ahead_v = np.where(first, head_v, ro.v[prev])
+    ahead_a = np.where(first, head_a, ro.a[prev, :-1])
+    acts = valid[:, 1:]  # (A, K) the steps with an applied acceleration
+
+    def peak(a: np.ndarray) -> np.ndarray:
+        return np.max(np.where(acts, np.maximum(-a, 0.0), 0.0), axis=1)
+
+    def dev(v: np.ndarray) -> np.ndarray:
+        d = np.where(valid, v - v[:, :1], 0.0)
+        return np.sqrt((d**2).sum(axis=1) * ro.dt)
+
+    own_peak, own_dev = peak(ro.a[:, :-1]), dev(ro.v)
+    ahead_peak, ahead_dev = peak(ahead_a), dev(ahead_v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return {"peak_decel": own_peak, "speed_dev": own_dev,
+                "peak_decel_ratio": np.where(ahead_peak > 0, own_peak / ahead_peak, np.nan),
+                "speed_dev_ratio": np.where(ahead_dev > 0, own_dev / ahead_dev, np.nan)}
 
 
 def _finite_mean(x: pd.Series) -> float | None:
@@ -52,69 +88,105 @@ def _finite_mean(x: pd.Series) -> float | None:
     return float(x.mean()) if len(x) else None
 
 
+def _median(x: pd.Series) -> float | None:
+    x = x.to_numpy(np.float64)
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if len(x) else None
+
+
 def summarise(per_rollout: pd.DataFrame) -> list[dict]:
-    """Aggregate per (policy, alpha): rates and means over rollouts (NaN-aware)."""
+    """Aggregate per (policy, alpha, vehicle): rates, means and medians over rollouts
+    (NaN-aware); the string-stability ratios as medians (< 1: disturbances shrink)."""
     out = []
-    for (policy, alpha), g in per_rollout.groupby(["policy", "alpha"], dropna=False, sort=False):
-        ttc = g["min_ttc"].to_numpy(np.float64)
+    keys = ["policy", "alpha", "vehicle", "driver"]
+    for (policy, alpha, vehicle, driver), g in per_rollout.groupby(keys, dropna=False,
+                                                                   sort=False):
         out.append({
             "policy": policy, "alpha": None if np.isnan(alpha) else float(alpha),
+            "vehicle": int(vehicle), "driver": driver,
             "rollouts": len(g), "scenarios": int(g["scenario"].nunique()),
             "collision_rate": float(g["collided"].mean()),
             "min_dhw_mean": _finite_mean(g["min_dhw"]),
             "min_dhw_min": float(g["min_dhw"].min()),
-            "min_ttc_median": float(np.median(ttc[np.isfinite(ttc)])) if np.isfinite(ttc).any()
-            else None,
+            "min_ttc_median": _median(g["min_ttc"]),
             "thw_low_share_mean": _finite_mean(g["thw_low_share"]),
             "ade_mean": _finite_mean(g["ade"]), "fde_mean": _finite_mean(g["fde"]),
+            "peak_decel_ratio_median": _median(g["peak_decel_ratio"]),
+            "speed_dev_ratio_median": _median(g["speed_dev_ratio"]),
         })
     return out
 
 
 def final_quantile_metrics(
-    sampled: pd.DataFrame, fixed: pd.DataFrame | None, sc: Scenarios, alphas: list[float],
+    sampled: pd.DataFrame, compared: dict[str, pd.DataFrame], sc: Scenarios,
+    alphas: list[float],
 ) -> dict:
-    """Quantile metrics of the final follower position from sampled rollouts.
+    """Quantile metrics of the final positions from sampled rollouts, per vehicle.
 
-    Per scenario, the sampled final positions (collided samples excluded, their count kept)
-    give empirical quantiles. ``quantile_fde[alpha]`` is the mean pinball loss of the empirical
-    alpha-quantile for the logged final position; ``log_rank`` is the logged final position's
-    empirical level (mid-rank) among the samples, ideally U(0, 1), with ``log_rank_coverage``
-    the share of scenarios with rank <= alpha. ``fixed_level_reached[alpha]``: the empirical level
-    that the constant-alpha rollout's final position reaches among the samples; compounding
-    alpha-quantile actions over many steps puts it above alpha (the paper's observation).
+    Per scenario and vehicle, the sampled final positions (rollouts that ended early
+    excluded, their count kept) give empirical quantiles. For vehicle 1, the logged follower:
+    ``quantile_fde[alpha]`` is the mean pinball loss of the empirical alpha-quantile for the
+    logged final position; ``log_rank`` is the logged final position's empirical level
+    (mid-rank) among the samples, ideally U(0, 1), with ``log_rank_coverage`` the share of
+    scenarios with rank <= alpha.
+
+    ``compared`` holds other rollouts, e.g. ``{"fixed": ..., "process": ...}``; for each,
+    ``<name>_level_reached[alpha]`` is the empirical level that their final positions reach
+    among the samples. Compounding constant alpha-quantile actions over many steps puts it
+    above alpha (the paper's observation); a persistent level process spreads it out. With
+    several vehicles, ``by_vehicle`` repeats these per vehicle (the first gap's level is one
+    minus its position's: the head replays the same trajectory in every rollout).
     """
     log_final = sc.follower_front[:, -1]
-    finals = {i: g["s_final"].to_numpy() for i, g in sampled.groupby("scenario")}
-    finals = {i: f[np.isfinite(f)] for i, f in finals.items()}
-    usable = [i for i, f in finals.items() if len(f)]
-    ranks = np.array([_mid_rank(finals[i], log_final[i]) for i in usable])
+    finals = {key: f[np.isfinite(f)] for key, f in (
+        (key, g["s_final"].to_numpy()) for key, g in sampled.groupby(["scenario", "vehicle"]))}
+    usable = [i for (i, j), f in finals.items() if j == 1 and len(f)]
+    ranks = np.array([_mid_rank(finals[i, 1], log_final[i]) for i in usable])
     fde = [None] * len(alphas)
     if usable:
-        q = np.array([np.quantile(finals[i], alphas) for i in usable])  # (U, L) m
+        q = np.array([np.quantile(finals[i, 1], alphas) for i in usable])  # (U, L) m
         fde = pinball(log_final[usable][:, None], q[:, :, None], alphas).mean(axis=(0, 2)).tolist()
+    ended = ~np.isfinite(sampled["s_final"].to_numpy())
     result = {
         "scenarios": len(usable),
         "samples_collided": int(sampled["collided"].sum()),
-        "samples": len(sampled),
+        "samples_ended_early": int(ended.sum()),
+        "samples": int((sampled["vehicle"] == 1).sum()),
         "quantile_fde": {str(a): f for a, f in zip(alphas, fde, strict=True)},
         "log_rank_mean": float(ranks.mean()) if len(ranks) else None,
         "log_rank_coverage": {str(a): float((ranks <= a).mean()) if len(ranks) else None
                               for a in alphas},
     }
-    if fixed is not None:
-        reached = {}
-        for a, g in fixed.groupby("alpha"):
-            levels = [_mid_rank(finals[i], s) for i, s in zip(g["scenario"], g["s_final"],
-                                                              strict=True)
-                      if i in usable and np.isfinite(s)]
-            reached[str(float(a))] = {
-                "mean": float(np.mean(levels)) if levels else None,
-                "median": float(np.median(levels)) if levels else None,
-                "minus_alpha_mean": float(np.mean(levels) - a) if levels else None,
-                "scenarios": len(levels)}
-        result["fixed_level_reached"] = reached
+    vehicles = sorted(sampled["vehicle"].unique())
+    by_vehicle = {str(j): {} for j in vehicles}
+    for name, other in compared.items():
+        for j in vehicles:
+            by_vehicle[str(j)][f"{name}_level_reached"] = _levels_reached(
+                other[other["vehicle"] == j], finals, j)
+    result |= by_vehicle[str(1)] if 1 in vehicles else {}
+    if len(vehicles) > 1:
+        result["by_vehicle"] = by_vehicle
     return result
+
+
+def _levels_reached(other: pd.DataFrame, finals: dict, vehicle: int) -> dict:
+    """Per level of ``other``, the empirical levels its final positions reach among the
+    sampled ones of the same scenario and vehicle: mean, median, spread and distance to
+    alpha."""
+    reached = {}
+    for a, g in other.groupby("alpha"):
+        levels = np.array([_mid_rank(finals[i, vehicle], s) for i, s in zip(
+            g["scenario"], g["s_final"], strict=True)
+            if len(finals.get((i, vehicle), ())) and np.isfinite(s)])
+        ok = len(levels) > 0
+        reached[str(float(a))] = {
+            "mean": float(levels.mean()) if ok else None,
+            "median": float(np.median(levels)) if ok else None,
+            "q05": float(np.quantile(levels, 0.05)) if ok else None,
+            "q95": float(np.quantile(levels, 0.95)) if ok else None,
+            "minus_alpha_mean": float(levels.mean() - a) if ok else None,
+            "rollouts": len(levels)}
+    return reached
 
 
 def _mid_rank(samples: np.ndarray, x: float) -> float:

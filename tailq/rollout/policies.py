@@ -8,20 +8,10 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from tailq.data.features import DHW_MIN
 from tailq.rollout.dynamics import Observation
+from tailq.rollout.ego import IDM, EgoPolicy
 
-__all__ = ["Policy", "ConstantPolicy", "IDMPolicy", "QuantilePolicy", "SampledPolicy",
-           "IDM_DEFAULTS"]
-
-IDM_DEFAULTS = {  # Treiber et al. (2000) highway values
-    "a_max": 1.0,  # m/s^2
-    "b": 1.5,  # m/s^2, comfortable deceleration
-    "time_headway": 1.5,  # s
-    "s0": 2.0,  # m, jam distance
-    "v0": 33.3,  # m/s, desired speed (120 km/h)
-    "delta": 4.0,
-}
+__all__ = ["Policy", "ConstantPolicy", "IDMPolicy", "QuantilePolicy", "SampledPolicy"]
 
 
 class Policy(Protocol):
@@ -51,8 +41,7 @@ class ConstantPolicy:
         return np.full(len(obs.rows), float(self.accel))
 
 
-@dataclass
-class IDMPolicy:
+class IDMPolicy(EgoPolicy):
     """The Intelligent Driver Model on the net gap, a deterministic car-following baseline.
 
     Example:
@@ -63,23 +52,11 @@ class IDMPolicy:
         array([-0.659])
     """
 
-    a_max: float = IDM_DEFAULTS["a_max"]
-    b: float = IDM_DEFAULTS["b"]
-    time_headway: float = IDM_DEFAULTS["time_headway"]
-    s0: float = IDM_DEFAULTS["s0"]
-    v0: float = IDM_DEFAULTS["v0"]
-    delta: float = IDM_DEFAULTS["delta"]
-    name: str = "idm"
-
-    def act(self, obs: Observation) -> np.ndarray:
-        v, dv = obs.v, obs.v - obs.v_lead
-        s_star = self.s0 + np.maximum(
-            0.0, v * self.time_headway + v * dv / (2.0 * np.sqrt(self.a_max * self.b)))  # m
-        gap = np.maximum(obs.gap, DHW_MIN)  # m; at contact the episode ends anyway
-        return self.a_max * (1.0 - (v / self.v0) ** self.delta - (s_star / gap) ** 2)
+    def __init__(self, name: str = "idm", **params: float) -> None:
+        super().__init__(IDM(**params), name)
 
 
-def _tensor(features: np.ndarray, model: torch.nn.Module) -> torch.Tensor:
+def model_tensor(features: np.ndarray, model: torch.nn.Module) -> torch.Tensor:
     """Features as a tensor of the model's dtype, on the model's device."""
     param = next(model.parameters(), None)
     if param is None:
@@ -101,7 +78,7 @@ class QuantilePolicy:
 
     @torch.no_grad()
     def act(self, obs: Observation) -> np.ndarray:
-        s = _tensor(obs.features, self.model)
+        s = model_tensor(obs.features, self.model)
         a_cond = s.new_zeros(len(s), self.model.n_actions) if self.model.n_actions > 1 else None
         q = self.model.quantiles(s, torch.as_tensor(self.levels, dtype=s.dtype, device=s.device),
                                  a_cond)  # (N, L, D)
@@ -120,5 +97,5 @@ class SampledPolicy:
 
     @torch.no_grad()
     def act(self, obs: Observation) -> np.ndarray:
-        s = _tensor(obs.features, self.model)
+        s = model_tensor(obs.features, self.model)
         return self.model.sample(s, 1, self.generator)[:, 0, 0].double().cpu().numpy()

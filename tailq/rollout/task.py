@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +22,14 @@ from tailq.evaluation.sources import read_summary
 from tailq.models.base import level_index
 from tailq.progress import progress
 from tailq.rollout.batched import simulate_batched
+from tailq.rollout.ego import EgoPolicy, load_ego
 from tailq.rollout.highway import simulate_highway
 from tailq.rollout.metrics import final_quantile_metrics, rollout_metrics, summarise
-from tailq.rollout.plots import plot_scenario, plot_summary
+from tailq.rollout.platoon import Event, script_leader
+from tailq.rollout.plots import plot_platoon, plot_risk, plot_scenario, plot_spacetime, plot_summary
 from tailq.rollout.policies import IDMPolicy, QuantilePolicy, SampledPolicy
+from tailq.rollout.processes import LevelProcess, ProcessPolicy
+from tailq.rollout.safety import ego_safety
 from tailq.rollout.scenarios import held_out_scenarios
 from tailq.rollout.trajectories import concat_rollouts, log_rollouts
 from tailq.runs import (
@@ -53,10 +58,37 @@ def _check_levels(model, alphas: list[float]) -> None:
                          f" {model.kind.upper()} run was trained for, {trained}")
 
 
+@dataclass
+class Arm:
+    """One batch of rollouts: the platoon's drivers (front to back) and, per rollout, its
+    scenario, level and sample number."""
+
+    name: str
+    drivers: list
+    scenario: np.ndarray  # (R,)
+    alpha: np.ndarray | None = None  # (R,)
+    sample: np.ndarray | None = None  # (R,)
+
+
+def _platoon(learned, ego: EgoPolicy | None, followers: int, position: str) -> list:
+    """Drivers front to back: the learned followers, with the vehicle under test ahead of
+    them (``leader``) or behind them (``follower``)."""
+    drivers = [learned] * followers
+    if ego is None:
+        return drivers
+    return [ego, *drivers] if position == "leader" else [*drivers, ego]
+
+
 def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int,
-          device: torch.device) -> list[tuple]:
-    """(policy, scenario index, alpha, sample) of every batch of rollouts to simulate."""
+          device: torch.device) -> list[Arm]:
+    """Every batch of rollouts to simulate."""
     r = cfg.rollout
+    ego = load_ego(str(r.ego), OmegaConf.to_container(r.ego_params)) if r.ego else None
+    m = int(r.followers) + (ego is not None)
+
+    def platoon(policy) -> list:
+        return _platoon(policy, ego, int(r.followers), str(r.ego_position))
+
     arms, scenarios = [], np.arange(n)
     if r.policy == "model":
         from tailq.models import load_model
@@ -64,18 +96,27 @@ def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int,
         model = load_model(run_dir / "model.pt", map_location=device)
         name = str(summary.get("name") or model.kind.upper())
         alphas = [float(a) for a in r.alphas]
+        k = int(r.samples)
         if r.mode in ("fixed", "both"):
             _check_levels(model, alphas)
             alpha = np.tile(alphas, n)
-            arms.append((QuantilePolicy(model, alpha, name), np.repeat(scenarios, len(alphas)),
-                         alpha, None))
-        if r.mode in ("sample", "both"):
-            k = int(r.samples)
-            arms.append((SampledPolicy(model, int(r.seed), f"{name}-sampled"),
-                         np.repeat(scenarios, k), None, np.tile(np.arange(k), n)))
+            arms.append(Arm(name, platoon(QuantilePolicy(model, np.repeat(alpha, m), name)),
+                            np.repeat(scenarios, len(alphas)), alpha))
+        if r.mode == "process":
+            alpha = np.tile(np.repeat(alphas, k), n)  # (R,) each level's k drivers per scenario
+            process = LevelProcess(np.repeat(alpha, m), float(r.rho), float(r.style),
+                                   int(r.seed))
+            arms.append(Arm(f"{name}-process",
+                            platoon(ProcessPolicy(model, process, f"{name}-process")),
+                            np.repeat(scenarios, len(alphas) * k), alpha,
+                            np.tile(np.arange(k), n * len(alphas))))
+        if r.mode in ("sample", "both", "process"):
+            arms.append(Arm(f"{name}-sampled",
+                            platoon(SampledPolicy(model, int(r.seed), f"{name}-sampled")),
+                            np.repeat(scenarios, k), None, np.tile(np.arange(k), n)))
     if r.policy == "idm" or r.baseline_idm:
-        arms.append((IDMPolicy(**OmegaConf.to_container(r.idm), name="IDM"), scenarios, None,
-                     None))
+        idm = IDMPolicy(**OmegaConf.to_container(r.idm), name="IDM")
+        arms.append(Arm("IDM", platoon(idm), scenarios))
     return arms
 
 
@@ -108,36 +149,61 @@ def run(cfg: DictConfig) -> Path:
     summary = read_summary(run_dir)
     prepared = load_prepared(summary["dataset"])
     sc = held_out_scenarios(prepared, float(r.duration), int(r.scenarios), int(r.seed))
+
+    events = [Event(float(e.start), float(e.duration), float(e.accel)) for e in r.events]
+    sc = script_leader(sc, str(r.leader), events)
     arms = _arms(cfg, run_dir, summary, sc.count, device)
 
     simulate, results = ENGINES[str(r.engine)], []
-    for policy, scenario, alpha, sample in arms:
-        with progress(f"rollout {policy.name}", total=len(scenario) * sc.steps,
-                      unit="scenario-steps", enabled=bool(cfg.progress)) as bar:
-            results.append(simulate(sc, policy, scenario, feature_set=prepared.feature_set,
-                                    alpha=alpha, sample=sample, on_step=bar.advance))
-    results.append(log_rollouts(sc))
+    for arm in arms:
+        with progress(f"rollout {arm.name}", total=len(arm.scenario) * len(arm.drivers)
+                      * sc.steps, unit="vehicle-steps", enabled=bool(cfg.progress)) as bar:
+            results.append(simulate(sc, arm.drivers, arm.scenario,
+                                    feature_set=prepared.feature_set, alpha=arm.alpha,
+                                    sample=arm.sample, name=arm.name, on_step=bar.advance))
+    if not events and r.leader == "log":  # a scripted head has no logged ground truth
+        results.append(log_rollouts(sc))
 
     per_rollout = pd.concat([rollout_metrics(ro, sc) for ro in results], ignore_index=True)
     table = summarise(per_rollout)
-    sampled = per_rollout[per_rollout["policy"].str.endswith("-sampled")]
-    fixed = per_rollout[per_rollout["alpha"].notna()]
+    policy = per_rollout["policy"]
+    sampled = per_rollout[policy.str.endswith("-sampled")]
+    compared = {"fixed": per_rollout[per_rollout["alpha"].notna() & ~policy.str.endswith(
+        "-process")], "process": per_rollout[policy.str.endswith("-process")]}
+    compared = {k: v for k, v in compared.items() if len(v)}
+    drivers = arms[0].drivers if arms else []
+    ego_position = (1 if r.ego_position == "leader" else int(r.followers) + 1) if r.ego else None
     metrics = {
         **provenance(),
         "run": str(run_dir.resolve()), "model": summary.get("name"),
         "dataset": str(prepared.path), "engine": str(r.engine), "scenarios": sc.count,
         "duration_s": sc.steps * sc.dt, "steps": sc.steps, "frame_rate": sc.frame_rate,
         "dhw_definition": sc.dhw_definition,
-        "collision_rule": "net gap <= 0 ends the follower's episode at that step",
+        "collision_rule": "net gap <= 0 ends the episode of the vehicle and of every vehicle"
+                          " behind it at that step",
+        "platoon": [d.name for d in drivers], "leader": str(r.leader),
+        "events": [vars(e) for e in events], "mode": str(r.mode),
+        "level_process": {"rho": float(r.rho), "style": float(r.style),
+                          "levels": "QR: linear in alpha between the sorted trained levels,"
+                                    " flat beyond the outer ones; other models: exact"}
+        if r.mode == "process" else None,
         "summary": table,
         "final_position_quantiles": final_quantile_metrics(
-            sampled, fixed if len(fixed) else None, sc, [float(a) for a in r.alphas])
-        if len(sampled) else None,
-        "per_scenario": per_rollout[~per_rollout["policy"].str.endswith("-sampled")].drop(
+            sampled, compared, sc, [float(a) for a in r.alphas]) if len(sampled) else None,
+        "vehicle_under_test": {
+            "class": str(r.ego), "params": OmegaConf.to_container(r.ego_params),
+            "position": str(r.ego_position), "vehicle": ego_position,
+            "safety": ego_safety(per_rollout[policy != "log"], ego_position,
+                                 int(r.bootstrap), int(r.seed))} if ego_position else None,
+        "per_scenario": per_rollout[~policy.str.endswith("-sampled")
+                                    & ~policy.str.endswith("-process")].drop(
             columns=["sample"]).to_dict(orient="records"),
     }
 
-    tag = str(r.tag) if r.get("tag") else f"{summary.get('name', 'model')}-{r.policy}-{r.mode}"
+    name = summary.get("name") or "model"
+    tag = str(r.tag) if r.get("tag") else "-".join(
+        [name, str(r.policy), str(r.mode)] + ([f"x{r.followers}"] if r.followers != 1 else [])
+        + ([str(r.ego).rpartition(":")[2]] if r.ego else []))
     out = new_run_dir(cfg.paths.root, "rollout", tag)
     with discard_on_failure(out):  # a full disk or Ctrl-C leaves no half-written rollout
         atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
@@ -146,13 +212,22 @@ def run(cfg: DictConfig) -> Path:
         _parquet(trajectories, out / "trajectories.parquet")
         _parquet(per_rollout, out / "rollout_metrics.parquet")
         atomic_write_json(out / "metrics.json", json_safe(metrics))
-        name = summary.get("name") or "model"
+        figures = out / "figures"
         for i in range(min(int(r.plot_scenarios), sc.count)):
             rec, fol, lead = (int(sc.table[c].iloc[i]) for c in ("recording_id", "follower_id",
                                                                    "leader_id"))
-            plot_scenario(trajectories, i, f"{name}: recording {rec}, follower {fol} behind"
-                          f" {lead}", out / "figures" / f"scenario_{i:03d}.png")
+            title = f"{name}: recording {rec}, follower {fol} behind {lead}"
+            plot_scenario(trajectories, i, arms[0].name if arms else name, title,
+                          figures / f"scenario_{i:03d}.png")
+            if len(drivers) > 1:
+                g = trajectories[trajectories["policy"] == arms[0].name]
+                plot_spacetime(g, sc, i, title, figures / f"spacetime_{i:03d}.png")
+                plot_platoon(g, i, title, figures / f"platoon_{i:03d}.png")
         plot_summary(table, f"{name}: {sc.count} scenarios, {sc.steps * sc.dt:g} s",
-                     out / "figures" / "summary.png")
+                     figures / "summary.png")
+        if metrics["vehicle_under_test"]:
+            plot_risk(metrics["vehicle_under_test"]["safety"],
+                      f"{metrics['vehicle_under_test']['class']} as {r.ego_position}",
+                      figures / "risk.png")
     _print(table)
     return out

@@ -13,24 +13,29 @@ from tailq.rollout.scenarios import Scenarios
 
 __all__ = ["Rollouts", "Recorder", "concat_rollouts", "log_rollouts", "TRAJECTORY_COLUMNS"]
 
-TRAJECTORY_COLUMNS = ("scenario", "policy", "alpha", "sample", "step", "t", "s_follower", "v",
-                      "a", "dhw", "thw", "ttc_inv", "collided")
+TRAJECTORY_COLUMNS = ("scenario", "policy", "alpha", "sample", "vehicle", "driver", "step", "t",
+                      "s_follower", "v", "a", "dhw", "thw", "ttc_inv", "collided")
 
 
 @dataclass
 class Rollouts:
-    """R rollouts of K steps; step arrays are (R, K+1), NaN after a rollout ended.
+    """The vehicles of rollouts over K steps, one row per (rollout, vehicle): R rollouts of M
+    vehicles give A = R M rows, rollout r's vehicle j (1 = right behind the head) in row
+    ``r M + j - 1``. Step arrays are (A, K+1), NaN after a vehicle's episode ended.
 
-    A rollout ends at its collision step (net gap <= 0): that state is recorded with
-    ``collided`` True and nothing after it, since the follower's episode is over.
+    A vehicle's episode ends at its collision step (net gap <= 0): that state is recorded with
+    ``collided`` True and nothing after it. It also ends the episodes of the vehicles behind
+    it, which lose the vehicle they follow (their last state is recorded, not collided).
     """
 
-    policy: str
-    scenario: np.ndarray  # (R,) scenario index
-    alpha: np.ndarray  # (R,) fixed quantile level, NaN for sampled levels and baselines
-    sample: np.ndarray  # (R,) rollout number within (scenario, policy, alpha)
+    policy: str  # the rollout's arm, e.g. the learned drivers' policy
+    scenario: np.ndarray  # (A,) scenario index
+    alpha: np.ndarray  # (A,) quantile level of the arm, NaN for sampled levels and baselines
+    sample: np.ndarray  # (A,) rollout number within (scenario, policy, alpha)
+    vehicle: np.ndarray  # (A,) position behind the head vehicle, 1..M
+    driver: np.ndarray  # (A,) name of the policy driving the vehicle
     dt: float  # s
-    s: np.ndarray  # (R, K+1) m, follower front relative to its initial logged front
+    s: np.ndarray  # (A, K+1) m, vehicle front relative to the logged follower's initial front
     v: np.ndarray  # (R, K+1) m/s
     a: np.ndarray  # (R, K+1) m/s^2 applied from step k to k+1 (NaN at the last step)
     dhw: np.ndarray  # (R, K+1) m, the dataset's DHW definition
@@ -56,6 +61,8 @@ class Rollouts:
             "policy": self.policy,
             "alpha": self.alpha[r],
             "sample": self.sample[r].astype(np.int32),
+            "vehicle": self.vehicle[r].astype(np.int16),
+            "driver": self.driver[r],
             "step": k.astype(np.int32),
             "t": k * self.dt,
             "s_follower": self.s[r, k], "v": self.v[r, k], "a": self.a[r, k],
@@ -65,16 +72,25 @@ class Rollouts:
 
 
 class Recorder:
-    """Fills a :class:`Rollouts` step by step, for all rows at once or one row at a time."""
+    """Fills a :class:`Rollouts` step by step, for all rows at once or one row at a time.
+
+    ``scenario``, ``alpha`` and ``sample`` are per rollout (R,); ``drivers`` names the policy
+    of each of the M positions.
+    """
 
     def __init__(self, policy: str, scenario: np.ndarray, alpha: np.ndarray | None,
-                 sample: np.ndarray | None, steps: int, dt: float) -> None:
-        n = len(scenario)
+                 sample: np.ndarray | None, steps: int, dt: float,
+                 drivers: list[str] | None = None) -> None:
+        drivers = drivers or [policy]
+        m, r = len(drivers), len(scenario)
+        n = r * m
         nan = np.full((n, steps + 1), np.nan)
         self.out = Rollouts(
-            policy=policy, scenario=np.asarray(scenario),
-            alpha=np.full(n, np.nan) if alpha is None else np.asarray(alpha, np.float64),
-            sample=np.zeros(n, np.int64) if sample is None else np.asarray(sample),
+            policy=policy, scenario=np.repeat(np.asarray(scenario), m),
+            alpha=np.repeat(np.full(r, np.nan) if alpha is None else np.asarray(alpha, np.float64),
+                            m),
+            sample=np.repeat(np.zeros(r, np.int64) if sample is None else np.asarray(sample), m),
+            vehicle=np.tile(np.arange(1, m + 1), r), driver=np.tile(np.array(drivers, object), r),
             dt=dt, s=nan.copy(), v=nan.copy(), a=nan.copy(), dhw=nan.copy(), thw=nan.copy(),
             ttc_inv=nan.copy(), collided=np.zeros((n, steps + 1), dtype=bool))
 

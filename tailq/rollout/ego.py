@@ -1,0 +1,160 @@
+"""The vehicle under test: a small protocol, the IDM and ACC references, and loading by path."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from tailq.data.features import DHW_MIN
+from tailq.errors import TailqError
+from tailq.rollout.dynamics import Observation
+
+__all__ = ["VehicleUnderTest", "IDM", "ACC", "EgoPolicy", "load_ego", "idm_acceleration",
+           "IDM_DEFAULTS"]
+
+IDM_DEFAULTS = {  # Treiber et al. (2000) highway values
+    "a_max": 1.0,  # m/s^2
+    "b": 1.5,  # m/s^2, comfortable deceleration
+    "time_headway": 1.5,  # s
+    "s0": 2.0,  # m, jam distance
+    "v0": 33.3,  # m/s, desired speed (120 km/h)
+    "delta": 4.0,
+}
+
+
+@runtime_checkable
+class VehicleUnderTest(Protocol):
+    """What ``rollout.ego=<module:Class>`` names: a class whose instances map the observation of
+    N vehicles to their accelerations.
+
+    ``act(v, gap, v_lead)`` gets arrays (N,): own speed (m/s), net gap to the vehicle ahead
+    (leader rear minus own front, m) and that vehicle's speed (m/s); it returns (N,)
+    accelerations in m/s^2. One instance drives every rollout at once, so it must be
+    vectorised and stateless across rows (keep per-row state indexed by position if needed).
+    The engines clip the result to :data:`~tailq.rollout.dynamics.ACCEL_RANGE` and never let a
+    vehicle reverse. The constructor's keyword arguments come from ``rollout.ego_params``.
+    """
+
+    def act(self, v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray) -> np.ndarray: ...
+
+
+def idm_acceleration(v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, *, a_max: float,
+                     b: float, time_headway: float, s0: float, v0: float,
+                     delta: float) -> np.ndarray:
+    """The Intelligent Driver Model (Treiber, Hennecke & Helbing 2000) on the net gap (m/s^2).
+
+    Example:
+        >>> idm_acceleration(np.array([30.0]), np.array([47.0]), np.array([30.0]), a_max=1.0,
+        ...                  b=1.5, time_headway=1.5, s0=2.0, v0=33.3, delta=4.0).round(3)
+        array([-0.659])
+    """
+    s_star = s0 + np.maximum(0.0, v * time_headway + v * (v - v_lead) / (2.0 * np.sqrt(a_max * b)))
+    gap = np.maximum(gap, DHW_MIN)  # m; at contact the episode ends anyway
+    return a_max * (1.0 - (v / v0) ** delta - (s_star / gap) ** 2)
+
+
+@dataclass
+class IDM:
+    """The IDM as a vehicle under test, with :data:`IDM_DEFAULTS`."""
+
+    a_max: float = IDM_DEFAULTS["a_max"]
+    b: float = IDM_DEFAULTS["b"]
+    time_headway: float = IDM_DEFAULTS["time_headway"]
+    s0: float = IDM_DEFAULTS["s0"]
+    v0: float = IDM_DEFAULTS["v0"]
+    delta: float = IDM_DEFAULTS["delta"]
+
+    def act(self, v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
+        return idm_acceleration(v, gap, v_lead, **vars(self))
+
+
+@dataclass
+class ACC:
+    """Adaptive cruise control with a constant time gap and a braking limit.
+
+    ``a = k_gap (gap - s0 - time_gap v) + k_speed (v_lead - v)``, capped by cruise control
+    ``k_cruise (v_set - v)`` and clipped to ``[-brake_max, accel_max]``. A constant-time-gap law
+    of this form is string stable iff ``k_gap time_gap^2 + 2 k_speed time_gap >= 2`` (its speed
+    transfer function ``(k_speed s + k_gap) / (s^2 + (k_speed + k_gap time_gap) s + k_gap)``
+    never exceeds 1); the defaults give 2.73. The braking limit is ISO 15622's 3.5 m/s^2, so a
+    leader braking harder can make it collide: the point of testing it.
+
+    Example:
+        >>> ACC().act(np.array([30.0, 30.0]), np.array([44.0, 10.0]), np.array([30.0, 20.0]))
+        array([ 0. , -3.5])
+    """
+
+    time_gap: float = 1.4  # s
+    s0: float = 2.0  # m, standstill gap
+    k_gap: float = 0.25  # 1/s^2
+    k_speed: float = 0.8  # 1/s
+    k_cruise: float = 0.4  # 1/s
+    v_set: float = 33.3  # m/s, set speed
+    accel_max: float = 2.0  # m/s^2
+    brake_max: float = 3.5  # m/s^2
+
+    def act(self, v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
+        follow = self.k_gap * (gap - self.s0 - self.time_gap * v) + self.k_speed * (v_lead - v)
+        return np.clip(np.minimum(follow, self.k_cruise * (self.v_set - v)), -self.brake_max,
+                       self.accel_max)
+
+
+class EgoPolicy:
+    """A :class:`VehicleUnderTest` as a rollout policy; its output is checked every step."""
+
+    def __init__(self, ego: VehicleUnderTest, name: str) -> None:
+        self.ego, self.name = ego, name
+
+    def act(self, obs: Observation) -> np.ndarray:
+        a = np.asarray(self.ego.act(obs.v.copy(), obs.gap.copy(), obs.v_lead.copy()),
+                       dtype=np.float64)
+        if a.shape != obs.v.shape or not np.isfinite(a).all():
+            raise TailqError(f"rollout.ego: {self.name}.act returned {_describe(a)} for"
+                             f" {len(obs.v)} vehicles; it must return {len(obs.v)} finite"
+                             " accelerations (m/s^2)")
+        return a
+
+
+def _describe(a: np.ndarray) -> str:
+    if a.shape != (a.size,) or a.ndim != 1:
+        return f"an array of shape {a.shape}"
+    bad = np.flatnonzero(~np.isfinite(a))
+    return f"{a[bad[0]]} at row {bad[0]}" if len(bad) else f"{a.size} values"
+
+
+def load_ego(path: str, params: dict | None = None) -> EgoPolicy:
+    """The vehicle under test named ``module:Class``, built with ``params`` (``rollout.ego``,
+    ``rollout.ego_params``).
+
+    Example:
+        >>> load_ego("tailq.rollout.ego:ACC", {"time_gap": 2.0}).ego.time_gap
+        2.0
+    """
+    module_name, sep, attr = str(path).partition(":")
+    if not sep or not module_name or not attr:
+        raise TailqError(f"rollout.ego={path!r}: expected <module>:<Class>, e.g."
+                         " tailq.rollout.ego:ACC")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise TailqError(f"rollout.ego={path!r}: cannot import {module_name!r} ({err})") from None
+    cls = getattr(module, attr, None)
+    if cls is None or not callable(cls):
+        raise TailqError(f"rollout.ego={path!r}: {module_name} has no class {attr!r}")
+    params = dict(params or {})
+    try:
+        inspect.signature(cls).bind(**params)
+    except (TypeError, ValueError) as err:
+        raise TailqError(f"rollout.ego_params={params}: {attr} does not take them ({err})"
+                         ) from None
+    try:
+        ego = cls(**params)
+    except (TypeError, ValueError) as err:
+        raise TailqError(f"rollout.ego_params={params}: {attr} refused them ({err})") from None
+    if not isinstance(ego, VehicleUnderTest):
+        raise TailqError(f"rollout.ego={path!r}: {attr} has no act(v, gap, v_lead) method")
+    return EgoPolicy(ego, attr)

@@ -1,0 +1,89 @@
+"""Persistent driver levels: a stationary AR(1) process in normal scores, and its policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from tailq.rollout.dynamics import Observation
+from tailq.rollout.policies import model_tensor
+
+__all__ = ["LevelProcess", "ProcessPolicy", "normal_scores"]
+
+# Levels stay inside the open unit interval in float32, where models evaluate them.
+LEVEL_EPS = 1e-6
+
+
+def normal_scores(alpha: np.ndarray) -> np.ndarray:
+    """Φ⁻¹ of levels, in float64.
+
+    Example:
+        >>> normal_scores(np.array([0.5, 0.975])).round(2)
+        array([0.  , 1.96])
+    """
+    return torch.special.ndtri(torch.as_tensor(alpha, dtype=torch.float64)).numpy()
+
+
+class LevelProcess:
+    r"""Each driver's quantile level over time: :math:`\alpha_t = \Phi(c + z_t)`.
+
+    .. math:: z_t = \sqrt{w}\,\eta + \sqrt{1 - w}\,u_t, \quad
+              u_t = \rho u_{t-1} + \sqrt{1 - \rho^2}\,\varepsilon_t
+
+    with :math:`u_0, \eta, \varepsilon_t \sim N(0, 1)` independent per driver, :math:`w` the
+    ``style`` share (a per-driver constant offset) and :math:`c = \Phi^{-1}(\alpha_c)` the
+    centre. :math:`z_t` is stationary N(0, 1), so at :math:`\alpha_c = 0.5` every step's level
+    is U(0, 1): ρ = 0 is independent sampling, ρ = 1 a constant random level per driver.
+    ρ is per step (at 25 Hz, ρ = 0.9 decorrelates in -dt / ln ρ = 0.38 s).
+
+    Each driver advances when it is next asked for a level, so the engines may step drivers
+    in any grouping (all at once, or one rollout at a time).
+
+    Example:
+        >>> p = LevelProcess(np.full(20000, 0.5), rho=0.9, style=0.0, seed=0)
+        >>> z0, z1 = (normal_scores(p.levels(np.arange(20000))) for _ in range(2))
+        >>> bool(abs(z0.std() - 1) < 0.02), bool(abs(np.corrcoef(z0, z1)[0, 1] - 0.9) < 0.01)
+        (True, True)
+    """
+
+    def __init__(self, centre: np.ndarray, rho: float, style: float, seed: int) -> None:
+        if not 0.0 <= rho <= 1.0 or not 0.0 <= style <= 1.0:
+            raise ValueError(f"rho={rho} and style={style} must lie in [0, 1]")
+        n = len(centre)
+        self.rng = np.random.default_rng(int(seed))
+        self.centre = normal_scores(centre)  # (A,) normal scores
+        self.rho, self.style = float(rho), float(style)
+        self.offset = np.sqrt(style) * self.rng.standard_normal(n)  # (A,) per-driver style
+        self.u = self.rng.standard_normal(n)  # (A,) stationary start
+        self.started = np.zeros(n, dtype=bool)
+
+    def levels(self, rows: np.ndarray) -> np.ndarray:
+        """The next level of each driver in ``rows`` (its first call gives its start)."""
+        step = self.started[rows]
+        eps = self.rng.standard_normal(len(rows))
+        u = self.u[rows]
+        self.u[rows] = np.where(step, self.rho * u + np.sqrt(1.0 - self.rho**2) * eps, u)
+        self.started[rows] = True
+        z = self.centre[rows] + self.offset[rows] + np.sqrt(1.0 - self.style) * self.u[rows]
+        return np.clip(torch.special.ndtr(torch.from_numpy(z)).numpy(), LEVEL_EPS, 1.0 - LEVEL_EPS)
+
+
+class ProcessPolicy:
+    """The model's conditional quantile at each driver's current :class:`LevelProcess` level.
+
+    Levels between a QR run's trained ones are interpolated (``quantiles_at``); the process's
+    levels are recorded in ``last_levels`` for inspection.
+    """
+
+    def __init__(self, model: torch.nn.Module, process: LevelProcess, name: str) -> None:
+        self.model, self.process, self.name = model, process, name
+        self.last_levels = np.empty(0)
+
+    @torch.no_grad()
+    def act(self, obs: Observation) -> np.ndarray:
+        s = model_tensor(obs.features, self.model)
+        self.last_levels = self.process.levels(obs.rows)
+        u = torch.as_tensor(self.last_levels, dtype=s.dtype, device=s.device)[:, None]
+        u = u.expand(-1, self.model.n_actions)
+        a_cond = s.new_zeros(len(s), self.model.n_actions) if self.model.n_actions > 1 else None
+        return self.model.quantiles_at(s, u, a_cond)[:, 0].double().cpu().numpy()
