@@ -52,7 +52,8 @@ BENCHES = [
      ["--rows", "100000", "--real-rows", "10000", "--repeats", "1"] if QUICK else
      ["--real-rows", "1000000", "--repeats", "1"], True),
     ("rollout", "rollout engines: highway-env vs batched", "benchmarks.bench_rollout",
-     ["--scenarios", "5", "--repeats", "1"] if QUICK else [], False),
+     ["--scenarios", "5", "--repeats", "1", "--platoon-rollouts", "200", "--highway-rollouts", "2"]
+     if QUICK else [], False),
 ]
 
 

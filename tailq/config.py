@@ -307,6 +307,10 @@ class ReportConfig(_ScoringConfig):
     tag: str = "report"
 
 
+def _mapping(value: Any) -> str | None:
+    return None if isinstance(value, DictConfig) else "must be {name: value, ...} or null"
+
+
 @dataclass
 class LeaderEventConfig:
     start: float = field(default=MISSING, metadata=rule(at_least(0)))  # s after the start
@@ -346,7 +350,8 @@ class RolloutSection:
     style: float = field(default=0.0, metadata=rule(between(0, 1)))
     # the vehicle under test, <module>:<Class> with act(v, gap, v_lead) (tailq.rollout.ego)
     ego: str | None = None
-    ego_params: dict[str, Any] = field(default_factory=dict)  # its constructor's arguments
+    # {name: value, ...} of its constructor's arguments; null = none
+    ego_params: Any = field(default=None, metadata=rule(_mapping))
     # leader: first behind the head, ahead of the followers; follower: behind them
     ego_position: str = field(default="follower", metadata=rule(one_of("leader", "follower")))
     # the head vehicle: log (replayed) | scripted (the logged initial speed held); events

@@ -11,6 +11,7 @@ from statistics import NormalDist
 
 import numpy as np
 import pytest
+import torch
 
 FIXTURES = Path(__file__).parent / "fixtures"
 EDGE = FIXTURES / "edge"  # hand-made edge cases, see fixtures/make_edge.py
@@ -66,3 +67,62 @@ _STANDARD_NORMAL = NormalDist()
 norm_ppf = np.vectorize(_STANDARD_NORMAL.inv_cdf, otypes=[float])  # Φ⁻¹, without scipy
 norm_cdf = np.vectorize(_STANDARD_NORMAL.cdf, otypes=[float])
 norm_pdf = np.vectorize(_STANDARD_NORMAL.pdf, otypes=[float])
+
+
+# Rollouts ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory) -> Path:
+    """A quickly trained QR run on one generated known-truth recording (CLI train)."""
+    root = tmp_path_factory.mktemp("rollout")
+    done = run_cli("train", f"paths.root={root}", "data.recordings=1", "data.duration=60",
+                   "trainer.epochs=1", "model.hparams.hidden=8", "model.hparams.depth=1",
+                   "progress=false", cwd=FIXTURES.parent.parent)
+    return last_output(done)
+
+
+@pytest.fixture(scope="session")
+def scenarios(trained):
+    """Twelve 4 s test-split scenarios of :func:`trained`'s dataset."""
+    import json
+
+    from tailq.data.dataset import load_prepared
+    from tailq.rollout import held_out_scenarios
+
+    summary = json.loads((trained / "summary.json").read_text())
+    return held_out_scenarios(load_prepared(summary["dataset"]), duration_s=4.0, count=12, seed=0)
+
+
+@pytest.fixture(scope="session")
+def edge_pair():
+    """Scenarios of the hand-made edge recording's one leader-follower pair."""
+    from tailq.data.formats.highd import read_recording, to_tracks
+    from tailq.data.scenario_tracks import scenario_frame
+    from tailq.rollout.scenarios import recording_scenarios, select_scenarios
+
+    tracks = scenario_frame(to_tracks(read_recording(EDGE, 1)))
+    table, arrays = recording_scenarios(tracks, steps=98)
+    return select_scenarios([table], [arrays], 5, 0, 25.0, "front_to_rear")
+
+
+class StandIn(torch.nn.Module):
+    """A monotone quantile stand-in: IDM on the features plus an increasing offset in alpha."""
+
+    n_actions = 1
+    fixed_levels = None
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.unused = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
+
+    def _idm(self, s):
+        dhw, v, v_lead = s[:, 0], s[:, 3], s[:, 4]
+        s_star = 2.0 + v * 1.5 + v * (v - v_lead) / (2 * 1.5**0.5)
+        return 1.0 - (v / 33.3) ** 4 - (s_star / dhw.clamp(min=0.1)) ** 2  # (N,)
+
+    def quantiles(self, s, alphas, a_cond=None):
+        return (self._idm(s)[:, None] + 0.6 * torch.logit(alphas)[None])[..., None]  # (N, L, 1)
+
+    def quantiles_at(self, s, u, a_cond=None):
+        return self._idm(s)[:, None] + 0.6 * torch.logit(u)  # (N, 1)

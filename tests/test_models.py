@@ -108,6 +108,9 @@ def test_contract(case: str, tmp_path):
     if not isinstance(model, QR) or model.noncrossing:
         assert (q.diff(dim=1) >= 0).all(), "quantiles must not decrease in alpha"
 
+    some = [6, 0, 3]  # a subset, out of order: the same numbers as with every level
+    torch.testing.assert_close(model.quantiles(s, [ALPHAS[i] for i in some], a_cond=a),
+                               q[:, some], atol=1e-6, rtol=1e-6)
     # per-row levels: the trained levels give exactly quantiles(); monotone in u for every model
     # (QR sorts crossed levels before interpolating)
     pick = torch.arange(64) % len(ALPHAS)

@@ -11,23 +11,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import torch
+from conftest import StandIn
 
-from tailq.data.dataset import load_prepared
-from tailq.data.formats.highd import read_recording, to_tracks
-from tailq.data.scenario_tracks import scenario_frame
 from tailq.rollout import (
     ConstantPolicy,
     FollowingEnv,
     IDMPolicy,
     QuantilePolicy,
-    held_out_scenarios,
     simulate_batched,
     simulate_highway,
 )
 from tailq.rollout.dynamics import to_action
 from tailq.rollout.metrics import final_quantile_metrics, rollout_metrics
-from tailq.rollout.scenarios import recording_scenarios, select_scenarios
 
 ROOT = Path(__file__).resolve().parent.parent
 EDGE = ROOT / "tests" / "fixtures" / "edge"
@@ -37,46 +32,6 @@ ENGINES = (simulate_batched, simulate_highway)
 def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "tailq.cli", *args], capture_output=True,
                           text=True, cwd=ROOT, timeout=300)
-
-
-@pytest.fixture(scope="session")
-def trained(tmp_path_factory) -> Path:
-    """A quickly trained QR run on one generated known-truth recording (CLI train)."""
-    root = tmp_path_factory.mktemp("rollout")
-    done = _cli("train", f"paths.root={root}", "data.recordings=1", "data.duration=60",
-                "trainer.epochs=1", "model.hparams.hidden=8", "model.hparams.depth=1",
-                "progress=false")
-    assert done.returncode == 0, done.stderr
-    return Path(done.stdout.strip().splitlines()[-1].removeprefix("output: "))
-
-
-@pytest.fixture(scope="session")
-def scenarios(trained):
-    summary = json.loads((trained / "summary.json").read_text())
-    return held_out_scenarios(load_prepared(summary["dataset"]), duration_s=4.0, count=12, seed=0)
-
-
-@pytest.fixture(scope="session")
-def edge_pair():
-    tracks = scenario_frame(to_tracks(read_recording(EDGE, 1)))
-    table, arrays = recording_scenarios(tracks, steps=98)
-    return select_scenarios([table], [arrays], 5, 0, 25.0, "front_to_rear")
-
-
-class StandIn(torch.nn.Module):
-    """A monotone quantile stand-in: IDM on the features plus an increasing offset in alpha."""
-
-    n_actions = 1
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.unused = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
-
-    def quantiles(self, s, alphas, a_cond=None):
-        dhw, v, v_lead = s[:, 0], s[:, 3], s[:, 4]
-        s_star = 2.0 + v * 1.5 + v * (v - v_lead) / (2 * 1.5**0.5)
-        idm = 1.0 - (v / 33.3) ** 4 - (s_star / dhw.clamp(min=0.1)) ** 2
-        return (idm[:, None] + 0.6 * torch.logit(alphas)[None])[..., None]  # (N, L, 1)
 
 
 def test_scenario_table(scenarios):

@@ -116,17 +116,23 @@ class QR(QuantileModel):
     def independent_levels(self) -> bool:
         return not self.noncrossing
 
-    def _dim_levels(self, j: int, s_n: Tensor, x_cond: Tensor) -> Tensor:
-        """Normalised quantiles (N, L) of dim j at every level, given x_cond[:, :j]."""
+    def _dim_levels(self, j: int, s_n: Tensor, x_cond: Tensor,
+                    index: Tensor | None = None) -> Tensor:
+        """Normalised quantiles (N, L) of dim j at every level (or (N, M) at level indices
+        ``index``), given x_cond[:, :j]."""
         inputs = torch.cat([s_n, x_cond[:, :j]], dim=-1)  # (N, F + j)
         if self.noncrossing:
-            return _cumulative_levels(self.nets[j](inputs), self.median)
-        return self.nets[j](inputs)[..., 0].T  # (L, N) -> (N, L)
+            q = _cumulative_levels(self.nets[j](inputs), self.median)
+            return q if index is None else q[:, index]
+        return self.nets[j](inputs, index)[..., 0].T  # (L, N) -> (N, L)
 
-    def _levels_normalised(self, s: Tensor, x_cond: Tensor) -> Tensor:
-        """Normalised quantiles (N, L, D) at every level, dim j given x_cond[:, :j]."""
+    def _levels_normalised(self, s: Tensor, x_cond: Tensor,
+                           index: Tensor | None = None) -> Tensor:
+        """Normalised quantiles (N, L, D) at every level (or at level indices ``index``), dim
+        j given x_cond[:, :j]."""
         s_n = self.norm.features(s)
-        return torch.stack([self._dim_levels(j, s_n, x_cond) for j in range(self.n_actions)], -1)
+        return torch.stack([self._dim_levels(j, s_n, x_cond, index)
+                            for j in range(self.n_actions)], -1)
 
     def per_level_loss(self, s: Tensor, a: Tensor) -> Tensor:
         """Each level's mean pinball loss (normalised units), summed over dims, shape (L,).
@@ -189,8 +195,9 @@ class QR(QuantileModel):
         """Quantiles (N, L, D) at ``alphas``, which must be among the model's ``levels``."""
         self._check(s)
         index = self._level_index(as_alphas(alphas, self.levels))
-        q = self._levels_normalised(s, self._condition(s, a_cond))
-        return self.norm.physical_actions(q[:, index])
+        # independent levels: only the requested networks run (a rollout at one level: 1/L)
+        q = self._levels_normalised(s, self._condition(s, a_cond), index)
+        return self.norm.physical_actions(q)
 
     def quantiles_at(self, s: Tensor, u: Tensor, a_cond: Tensor | None = None) -> Tensor:
         """Quantiles (N, D) at per-row levels ``u`` (N, D), interpolated linearly in α between

@@ -171,8 +171,8 @@ def final_quantile_metrics(
 
 def _levels_reached(other: pd.DataFrame, finals: dict, vehicle: int) -> dict:
     """Per level of ``other``, the empirical levels its final positions reach among the
-    sampled ones of the same scenario and vehicle: mean, median, spread and distance to
-    alpha."""
+    sampled ones of the same scenario and vehicle: mean, median, spread, the share outside
+    the samples' central 90 % and the distance to alpha."""
     reached = {}
     for a, g in other.groupby("alpha"):
         levels = np.array([_mid_rank(finals[i, vehicle], s) for i, s in zip(
@@ -184,6 +184,8 @@ def _levels_reached(other: pd.DataFrame, finals: dict, vehicle: int) -> dict:
             "median": float(np.median(levels)) if ok else None,
             "q05": float(np.quantile(levels, 0.05)) if ok else None,
             "q95": float(np.quantile(levels, 0.95)) if ok else None,
+            # beyond the samples' central 90 %: 0.1 if the rollouts were draws like them
+            "outside_90": float(np.mean((levels < 0.05) | (levels > 0.95))) if ok else None,
             "minus_alpha_mean": float(levels.mean() - a) if ok else None,
             "rollouts": len(levels)}
     return reached

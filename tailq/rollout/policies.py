@@ -67,8 +67,9 @@ def model_tensor(features: np.ndarray, model: torch.nn.Module) -> torch.Tensor:
 class QuantilePolicy:
     """A trained model's conditional ``alpha[row]``-quantile of the longitudinal action.
 
-    Rows at different levels share one batched model call over the distinct levels. A 2d
-    model's longitudinal quantile does not depend on the lateral action, so ``a_cond`` is zero.
+    One model call per distinct level among the rows, for those rows only: a model's cost
+    grows with the levels it evaluates (QR runs one network per level). A 2d model's
+    longitudinal quantile does not depend on the lateral action, so ``a_cond`` is zero.
     """
 
     def __init__(self, model: torch.nn.Module, alpha: np.ndarray, name: str = "model") -> None:
@@ -80,10 +81,15 @@ class QuantilePolicy:
     def act(self, obs: Observation) -> np.ndarray:
         s = model_tensor(obs.features, self.model)
         a_cond = s.new_zeros(len(s), self.model.n_actions) if self.model.n_actions > 1 else None
-        q = self.model.quantiles(s, torch.as_tensor(self.levels, dtype=s.dtype, device=s.device),
-                                 a_cond)  # (N, L, D)
-        pick = torch.as_tensor(self.level_of_row[obs.rows], device=s.device)
-        return q[torch.arange(len(s), device=s.device), pick, 0].double().cpu().numpy()
+        level = self.level_of_row[obs.rows]  # (N,) index into self.levels
+        out = np.empty(len(s))
+        for i in np.unique(level):
+            rows = np.flatnonzero(level == i)
+            alpha = torch.as_tensor(self.levels[i : i + 1], dtype=s.dtype, device=s.device)
+            q = self.model.quantiles(s[rows], alpha,
+                                     None if a_cond is None else a_cond[rows])  # (n, 1, D)
+            out[rows] = q[:, 0, 0].double().cpu().numpy()
+        return out
 
 
 class SampledPolicy:

@@ -70,6 +70,10 @@ class Arm:
     sample: np.ndarray | None = None  # (R,)
 
 
+def _params(node) -> dict:
+    return {} if node is None else OmegaConf.to_container(node)
+
+
 def _platoon(learned, ego: EgoPolicy | None, followers: int, position: str) -> list:
     """Drivers front to back: the learned followers, with the vehicle under test ahead of
     them (``leader``) or behind them (``follower``)."""
@@ -83,7 +87,7 @@ def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int,
           device: torch.device) -> list[Arm]:
     """Every batch of rollouts to simulate."""
     r = cfg.rollout
-    ego = load_ego(str(r.ego), OmegaConf.to_container(r.ego_params)) if r.ego else None
+    ego = load_ego(str(r.ego), _params(r.ego_params)) if r.ego else None
     m = int(r.followers) + (ego is not None)
 
     def platoon(policy) -> list:
@@ -191,7 +195,7 @@ def run(cfg: DictConfig) -> Path:
         "final_position_quantiles": final_quantile_metrics(
             sampled, compared, sc, [float(a) for a in r.alphas]) if len(sampled) else None,
         "vehicle_under_test": {
-            "class": str(r.ego), "params": OmegaConf.to_container(r.ego_params),
+            "class": str(r.ego), "params": _params(r.ego_params),
             "position": str(r.ego_position), "vehicle": ego_position,
             "safety": ego_safety(per_rollout[policy != "log"], ego_position,
                                  int(r.bootstrap), int(r.seed))} if ego_position else None,
