@@ -59,10 +59,12 @@ def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, s
             where = ("ahead of" if position == "leader" else "behind")
             lines += [f"**ACC {where} {followers} QR drivers**, the head braking at −6 m/s² for"
                       f" 2 s from t = 3 s; {n} test-split scenarios × 10 s; process arms"
-                      f" {samples} drivers per scenario and level. Collision = the ACC hit or was"
-                      " hit; min TTC of the pairs it belongs to; 95 % CIs resampling scenarios"
+                      f" {samples} drivers per scenario and level. Collision = the ACC hit or"
+                      " was hit; cut short = its episode ended with a crash ahead of it; min TTC"
+                      " of the pairs it belongs to; 95 % CIs resampling scenarios"
                       f" ({seconds:.0f} s of rollouts).", ""]
             for key, title, fmt in (("collision", "collision rate", "{:.3f}"),
+                                    ("cut_short", "cut short by a crash ahead", "{:.3f}"),
                                     ("min_ttc_median", "median min TTC (s)", "{:.2f}"),
                                     ("min_ttc_p05", "5 % min TTC (s)", "{:.2f}")):
                 lines += [f"| {title} | " + " | ".join(f"α = {a:g}" for a in ALPHAS) + " |",

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from conftest import StandIn, last_output, run_cli
 
 from tailq.errors import TailqError
@@ -72,6 +73,25 @@ def test_collision_ends_the_vehicle_and_those_behind_not_those_ahead(scenarios):
     np.testing.assert_array_equal(last[:, 3], last[:, 1])
     assert (last[:, 0] == scenarios.steps).all()
     np.testing.assert_array_equal(ro.s[::4], solo.s)  # nobody looks backwards
+
+
+def test_each_vehicle_drives_at_its_rollouts_level(scenarios):
+    alphas = np.array([0.5, 0.75, 0.95, 0.99])
+    n, m = scenarios.count, 3
+    alpha = np.tile(alphas, n)  # (R,)
+    idx = np.repeat(np.arange(n), len(alphas))
+    drivers = [QuantilePolicy(StandIn(), np.repeat(alpha, m), "standin")] * m
+    ro = simulate_batched(scenarios, drivers, idx, alpha=alpha)
+    # the first action of every vehicle is the quantile at its rollout's level
+    v_ahead = np.where(ro.vehicle == 1, scenarios.leader_v[ro.scenario, 0],
+                       np.roll(ro.v[:, 0], 1))
+    state = torch.zeros(len(ro.v), 5, dtype=torch.float64)
+    state[:, 0], state[:, 3], state[:, 4] = (torch.from_numpy(x) for x in (
+        ro.dhw[:, 0], ro.v[:, 0], v_ahead))
+    expected = StandIn().quantiles_at(state, torch.from_numpy(ro.alpha)[:, None])[:, 0]
+    np.testing.assert_allclose(ro.a[:, 0], np.clip(expected.numpy(), -15, 15), atol=1e-9)
+    solo = simulate_batched(scenarios, QuantilePolicy(StandIn(), alpha, "standin"), idx)
+    np.testing.assert_array_equal(ro.s[::m], solo.s)  # vehicle 1 never sees the others
 
 
 # String stability ----------------------------------------------------------------------------
@@ -226,12 +246,13 @@ def test_ego_safety_attributes_collisions():
     for scenario, (ego_hit, rear_hit, ttc) in enumerate(
             [(False, True, 0.5), (False, False, 3.0), (True, False, 1.0), (False, False, np.nan)]):
         rows += [{"policy": "QR", "alpha": 0.9, "scenario": scenario, "sample": 0, "vehicle": 1,
-                  "collided": ego_hit, "min_ttc": 4.0},
+                  "collided": ego_hit, "min_ttc": 4.0, "s_final": np.nan if ego_hit else 1.0},
                  {"policy": "QR", "alpha": 0.9, "scenario": scenario, "sample": 0, "vehicle": 2,
-                  "collided": rear_hit, "min_ttc": ttc}]
+                  "collided": rear_hit, "min_ttc": ttc, "s_final": 1.0}]
     (out,) = ego_safety(pd.DataFrame(rows), position=1, n_boot=200)
     assert out["rollouts"] == 4
     assert out["collision"]["rate"] == 0.5 and out["rear_ended"]["rate"] == 0.25
+    assert out["cut_short"]["rate"] == 0.0
     assert out["collision"]["ci"][0] <= 0.5 <= out["collision"]["ci"][1]
     assert out["min_ttc_median"]["value"] == pytest.approx(2.0)  # of 0.5, 3, 1, 4
     assert out["rear_min_ttc_median"]["value"] == pytest.approx(1.0)  # of 0.5, 3, 1
@@ -277,6 +298,34 @@ def test_cli_platoon_process_and_vehicle_under_test(trained, tmp_path):
     bad = run_cli("rollout", *common, "rollout.ego=tailq.rollout.ego:Nope", cwd=ROOT, check=False)
     assert bad.returncode == 2 and "has no class 'Nope'" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("position", ["leader", "follower"])
+def test_arms_give_every_learned_vehicle_its_rollouts_level(trained, position):
+    from conftest import compose
+
+    from tailq.rollout.task import _arms
+
+    cfg = compose("rollout", [f"run={trained}", "rollout.followers=3", "rollout.mode=process",
+                              "rollout.samples=2", "rollout.ego=tailq.rollout.ego:ACC",
+                              f"rollout.ego_position={position}"])
+    summary = json.loads((trained / "summary.json").read_text())
+    arms = {a.name: a for a in _arms(cfg, trained, summary, 5, torch.device("cpu"))}
+    assert set(arms) == {"QR-process", "QR-sampled", "IDM"}
+    for arm in arms.values():
+        names = [d.name for d in arm.drivers]
+        assert names == (["ACC"] + [arm.name] * 3 if position == "leader"
+                         else [arm.name] * 3 + ["ACC"])
+    process = arms["QR-process"]
+    assert len(process.scenario) == 5 * 4 * 2  # scenarios x levels x samples
+    centre = process.drivers[1].process.centre.reshape(len(process.scenario), 4)  # (R, M)
+    np.testing.assert_allclose(centre, normal_scores(process.alpha)[:, None] + 0 * centre)
+    fixed = _arms(compose("rollout", [f"run={trained}", "rollout.followers=3",
+                                      "rollout.mode=fixed"]), trained, summary, 5,
+                  torch.device("cpu"))[0]
+    policy = fixed.drivers[0]
+    per_agent = policy.levels[policy.level_of_row].reshape(len(fixed.scenario), 3)
+    np.testing.assert_array_equal(per_agent, fixed.alpha[:, None] + 0 * per_agent)
 
 
 def test_platoon_start_copies_the_logged_follower(scenarios):

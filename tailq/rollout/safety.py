@@ -54,7 +54,8 @@ def ego_safety(per_rollout: pd.DataFrame, position: int, n_boot: int = 500,
     ``position`` (1 = right behind the head).
 
     ``collision``: it hit the vehicle ahead or the vehicle behind hit it; ``rear_ended``: the
-    latter only; ``min_ttc``: the smallest TTC of the two pairs it belongs to (its own to the
+    latter only; ``cut_short``: its episode ended with a crash ahead of it (censored);
+    ``min_ttc``: the smallest TTC of the two pairs it belongs to (its own to the
     vehicle ahead, the one behind to it), NaN where neither closed; ``rear_min_ttc``: the
     second pair's alone (the threat from behind). Rates and the median and 5th percentile of
     the min TTC, with 95 % CIs resampling scenarios.
@@ -69,6 +70,8 @@ def ego_safety(per_rollout: pd.DataFrame, position: int, n_boot: int = 500,
             ego.index)
         rear_hit = rear["collided"].fillna(False).to_numpy(bool)
         own_hit = ego["collided"].to_numpy(bool)
+        # a crash ahead of it ends its episode too: censored, not safe
+        cut_short = ~own_hit & ~np.isfinite(ego["s_final"].to_numpy(np.float64))
         rear_ttc = rear["min_ttc"].to_numpy(np.float64)
         ttc = np.fmin(ego["min_ttc"].to_numpy(np.float64), rear_ttc)
         scenario = ego.index.get_level_values("scenario").to_numpy()
@@ -80,6 +83,7 @@ def ego_safety(per_rollout: pd.DataFrame, position: int, n_boot: int = 500,
             "rollouts": len(ego), "scenarios": int(len(np.unique(scenario))),
             "collision": _rate(own_hit | rear_hit, scenario, n_boot, seed),
             "rear_ended": _rate(rear_hit, scenario, n_boot, seed),
+            "cut_short": _rate(cut_short, scenario, n_boot, seed),
             "min_ttc_median": {"value": median[0], "ci": list(median[1:])},
             "min_ttc_p05": {"value": p05[0], "ci": list(p05[1:])},
             "rear_min_ttc_median": {"value": rear_median[0], "ci": list(rear_median[1:])},
