@@ -3,27 +3,39 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import tempfile
 import time
 from pathlib import Path
 
+import torch
+
 from benchmarks.bench_models import _train
 from benchmarks.bench_training import _prepared
 from tailq.config import compose
 
-ALPHAS = (0.5, 0.95, 0.99)
 RHOS = (0.0, 0.9, 1.0)
 # the repeatable safety test: the head brakes hard at t = 3 s while the platoon follows
 BRAKE = "rollout.events=[{start: 3, duration: 2, accel: -6}]"
+# (title, where the vehicle under test drives, its parameters, the followers' levels): ahead of
+# the learned drivers their upper (late-braking) tail threatens it, behind them the lower one
+PLACEMENTS = [
+    ("ACC (braking limit 3.5 m/s²) ahead of", "leader", "{}", (0.5, 0.95, 0.99)),
+    ("ACC with emergency braking (limit 9 m/s²) ahead of", "leader", "{brake_max: 9}",
+     (0.5, 0.95, 0.99)),
+    ("ACC (braking limit 3.5 m/s²) behind", "follower", "{}", (0.01, 0.05, 0.5)),
+]
 
 
 def _rollout(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
     from tailq.rollout.task import run
 
     start = time.perf_counter()
-    out = run(compose("rollout", [f"run={run_dir}", f"paths.root={tmp}", "progress=false",
-                                  "rollout.plot_scenarios=0", *overrides]))
+    with contextlib.redirect_stdout(io.StringIO()):  # its tables would end up in the section
+        out = run(compose("rollout", [f"run={run_dir}", f"paths.root={tmp}", "progress=false",
+                                      "rollout.plot_scenarios=0", *overrides]))
     return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start
 
 
@@ -33,17 +45,19 @@ def _cell(stat: dict, fmt: str) -> str:
 
 
 def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, samples: int,
-         followers: int) -> str:
-    alphas = f"rollout.alphas=[{','.join(map(str, ALPHAS))}]"
+         followers: int, threads: int) -> str:
     lines = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         prepared = _prepared(tmp, recordings, minutes, dataset)
-        qr = _train(tmp, prepared.path, ["method=qr"], None, None)["run_dir"]
-        for position in ("leader", "follower"):
+        with contextlib.redirect_stdout(io.StringIO()):
+            qr = _train(tmp, prepared.path, ["method=qr"], None, None)["run_dir"]
+        torch.set_num_threads(threads)  # training pinned one thread per job
+        for title, position, params, alphas in PLACEMENTS:
             common = [f"rollout.scenarios={scenarios}", f"rollout.followers={followers}",
                       "rollout.ego=tailq.rollout.ego:ACC", f"rollout.ego_position={position}",
-                      BRAKE, alphas, f"rollout.samples={samples}"]
+                      f"rollout.ego_params={params}", BRAKE, f"rollout.samples={samples}",
+                      f"rollout.alphas=[{','.join(map(str, alphas))}]"]
             arms = {"constant α": ["rollout.mode=fixed"]} | {
                 f"process ρ = {rho:g}": ["rollout.mode=process", f"rollout.rho={rho}",
                                          "rollout.baseline_idm=false"] for rho in RHOS}
@@ -56,24 +70,24 @@ def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, s
                                if r["policy"] in ("QR", "QR-process")}
                 idm = next((r for r in safety if r["policy"] == "IDM"), idm)
                 n = metrics["scenarios"]
-            where = ("ahead of" if position == "leader" else "behind")
-            lines += [f"**ACC {where} {followers} QR drivers**, the head braking at −6 m/s² for"
-                      f" 2 s from t = 3 s; {n} test-split scenarios × 10 s; process arms"
-                      f" {samples} drivers per scenario and level. Collision = the ACC hit or"
-                      " was hit; cut short = its episode ended with a crash ahead of it; min TTC"
-                      " of the pairs it belongs to; 95 % CIs resampling scenarios"
+            lines += [f"**{title} {followers} QR drivers**, the head braking at −6 m/s² for 2 s"
+                      f" from t = 3 s; {n} test-split scenarios × 10 s; process arms {samples}"
+                      " drivers per scenario and level. Collision = the ACC hit or was hit; cut"
+                      " short = its episode ended with a crash ahead of it; min TTC of the"
+                      " pairs it belongs to; 95 % CIs resampling scenarios"
                       f" ({seconds:.0f} s of rollouts).", ""]
-            for key, title, fmt in (("collision", "collision rate", "{:.3f}"),
-                                    ("cut_short", "cut short by a crash ahead", "{:.3f}"),
-                                    ("min_ttc_median", "median min TTC (s)", "{:.2f}"),
-                                    ("min_ttc_p05", "5 % min TTC (s)", "{:.2f}")):
-                lines += [f"| {title} | " + " | ".join(f"α = {a:g}" for a in ALPHAS) + " |",
-                          "| --- |" + " --- |" * len(ALPHAS)]
+            for key, name, fmt in (("collision", "collision rate", "{:.3f}"),
+                                   ("rear_ended", "rear-ended", "{:.3f}"),
+                                   ("cut_short", "cut short by a crash ahead", "{:.3f}"),
+                                   ("min_ttc_median", "median min TTC (s)", "{:.2f}"),
+                                   ("min_ttc_p05", "5 % min TTC (s)", "{:.2f}")):
+                lines += [f"| {name} | " + " | ".join(f"α = {a:g}" for a in alphas) + " |",
+                          "| --- |" + " --- |" * len(alphas)]
                 lines += [f"| {label} | " + " | ".join(_cell(rows[label][a][key], fmt)
-                                                       for a in ALPHAS) + " |" for label in rows]
+                                                       for a in alphas) + " |" for label in rows]
                 if idm is not None:
                     lines.append(f"| IDM drivers | {_cell(idm[key], fmt)} |" + " |" * (
-                        len(ALPHAS) - 1))
+                        len(alphas) - 1))
                 lines.append("")
     return "\n".join(lines)
 
@@ -83,8 +97,10 @@ if __name__ == "__main__":
     p.add_argument("--recordings", type=int, default=3)
     p.add_argument("--minutes", type=float, default=10.0)
     p.add_argument("--dataset", help="a prepared dataset directory instead of generated data")
-    p.add_argument("--scenarios", type=int, default=400)
-    p.add_argument("--samples", type=int, default=8)
+    p.add_argument("--scenarios", type=int, default=250)
+    p.add_argument("--samples", type=int, default=6)
     p.add_argument("--followers", type=int, default=5)
+    p.add_argument("--threads", type=int, default=2)
     a = p.parse_args()
-    print(main(a.recordings, a.minutes, a.dataset, a.scenarios, a.samples, a.followers))
+    print(main(a.recordings, a.minutes, a.dataset, a.scenarios, a.samples, a.followers,
+               a.threads))

@@ -256,6 +256,8 @@ def test_ego_safety_attributes_collisions():
     assert out["collision"]["ci"][0] <= 0.5 <= out["collision"]["ci"][1]
     assert out["min_ttc_median"]["value"] == pytest.approx(2.0)  # of 0.5, 3, 1, 4
     assert out["rear_min_ttc_median"]["value"] == pytest.approx(1.0)  # of 0.5, 3, 1
+    lo, hi = out["min_ttc_p05"]["ci"]  # a 95 % interval over resampled scenarios
+    assert lo == pytest.approx(0.5) and hi == pytest.approx(3.0, abs=0.5)
 
 
 # CLI -----------------------------------------------------------------------------------------

@@ -134,15 +134,33 @@ def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.3g}"
 
 
-def _print(summary: list[dict]) -> None:
+def _print(summary: list[dict], safety: list[dict] | None) -> None:
     table = Table(title="rollout summary")
-    for col in ("policy", "alpha", "rollouts", "collision", "min DHW", "THW<0.5", "ADE", "FDE"):
+    for col in ("policy", "alpha", "vehicle", "rollouts", "collision", "min DHW", "THW<0.5",
+                "ADE", "FDE", "speed dev ratio"):
         table.add_column(col, justify="right")
     for r in summary:
-        table.add_row(r["policy"], _fmt(r["alpha"]), str(r["rollouts"]), _fmt(r["collision_rate"]),
-                      _fmt(r["min_dhw_mean"]), _fmt(r["thw_low_share_mean"]), _fmt(r["ade_mean"]),
-                      _fmt(r["fde_mean"]))
+        table.add_row(r["policy"], _fmt(r["alpha"]), f"{r['vehicle']} {r['driver']}",
+                      str(r["rollouts"]), _fmt(r["collision_rate"]), _fmt(r["min_dhw_mean"]),
+                      _fmt(r["thw_low_share_mean"]), _fmt(r["ade_mean"]), _fmt(r["fde_mean"]),
+                      _fmt(r["speed_dev_ratio_median"]))
     Console().print(table)
+    if not safety:
+        return
+    table = Table(title="vehicle under test (95 % CIs over scenarios)")
+    for col in ("policy", "alpha", "rollouts", "collision", "rear-ended", "cut short",
+                "median min TTC s"):
+        table.add_column(col, justify="right")
+    for r in safety:
+        table.add_row(r["policy"], _fmt(r["alpha"]), str(r["rollouts"]),
+                      *(_interval(r[k]["rate"], r[k]["ci"]) for k in ("collision", "rear_ended",
+                                                                      "cut_short")),
+                      _interval(r["min_ttc_median"]["value"], r["min_ttc_median"]["ci"]))
+    Console().print(table)
+
+
+def _interval(value: float | None, ci: list) -> str:
+    return "-" if value is None else f"{value:.3g} [{_fmt(ci[0])}, {_fmt(ci[1])}]"
 
 
 def run(cfg: DictConfig) -> Path:
@@ -233,5 +251,6 @@ def run(cfg: DictConfig) -> Path:
             plot_risk(metrics["vehicle_under_test"]["safety"],
                       f"{metrics['vehicle_under_test']['class']} as {r.ego_position}",
                       figures / "risk.png")
-    _print(table)
+    _print(table, metrics["vehicle_under_test"]["safety"] if metrics["vehicle_under_test"]
+           else None)
     return out
