@@ -224,7 +224,8 @@ def run(cfg: DictConfig) -> Path:
 
     name = summary.get("name") or "model"
     tag = str(r.tag) if r.get("tag") else "-".join(
-        [name, str(r.policy), str(r.mode)] + ([f"x{r.followers}"] if r.followers != 1 else [])
+        [name, str(r.policy), str(r.mode)] + ([f"rho{r.rho:g}"] if r.mode == "process" else [])
+        + ([f"x{r.followers}"] if r.followers != 1 else [])
         + ([str(r.ego).rpartition(":")[2]] if r.ego else []))
     out = new_run_dir(cfg.paths.root, "rollout", tag)
     with discard_on_failure(out):  # a full disk or Ctrl-C leaves no half-written rollout
