@@ -363,7 +363,9 @@ class RolloutSection:
     @staticmethod
     def cross_check(node: DictConfig) -> list[tuple[str, str]]:
         problems = []
-        if node.followers == 0 and (node.ego is None or node.ego_position == "leader"):
+        if node.ego is not None and not str(node.ego).strip():
+            problems.append(("ego", "must be <module>:<Class>, or null for none"))
+        if node.followers == 0 and (not node.ego or node.ego_position == "leader"):
             problems.append(("followers", "must be >= 1 unless a vehicle under test follows"
                              " ({prefix}ego=<module:Class> {prefix}ego_position=follower)"))
         for i, e in enumerate(node.events):
@@ -373,6 +375,9 @@ class RolloutSection:
         if node.policy == "idm" and node.mode not in ("fixed", "both"):
             problems.append(("mode", "the IDM baseline has no levels; use"
                              " {prefix}policy=model"))
+        if node.ego_params is not None and not node.ego:
+            problems.append(("ego_params", "has no vehicle under test to go to; set"
+                             " {prefix}ego=<module:Class>"))
         return problems
 
 

@@ -214,6 +214,8 @@ for args, needle in [
      "not within rollout.duration"),
     (["rollout", "run=r", "rollout.policy=idm", "rollout.mode=process"], "rollout.mode"),
     (["rollout", "run=r", "rollout.bootstrap=-1"], "rollout.bootstrap"),
+    (["rollout", "run=r", "rollout.ego=' '"], "rollout.ego"),
+    (["rollout", "run=r", "rollout.ego_params={time_gap: 2}"], "no vehicle under test"),
     (["report", "runs=[r]", "batch_rows=0"], "batch_rows"),
 ]:
     args_case("range-" + "-".join(args[:1] + args[-1:]), args, needle)

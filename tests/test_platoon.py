@@ -237,7 +237,7 @@ def test_ego_output_is_checked(scenarios):
         def act(self, v, gap, v_lead):
             return np.where(gap > 0, np.nan, 0.0)
 
-    with pytest.raises(TailqError, match=r"Broken.act returned nan at row 0"):
+    with pytest.raises(TailqError, match=r"Broken.act returned nan for row 0 at step 0"):
         simulate_batched(scenarios, EgoPolicy(Broken(), "Broken"), np.arange(2))
 
 
@@ -258,6 +258,8 @@ def test_ego_safety_attributes_collisions():
     assert out["rear_min_ttc_median"]["value"] == pytest.approx(1.0)  # of 0.5, 3, 1
     lo, hi = out["min_ttc_p05"]["ci"]  # a 95 % interval over resampled scenarios
     assert lo == pytest.approx(0.5) and hi == pytest.approx(3.0, abs=0.5)
+    (bare,) = ego_safety(pd.DataFrame(rows), position=1, n_boot=0)  # rollout.bootstrap=0
+    assert bare["min_ttc_median"] == {"value": out["min_ttc_median"]["value"], "ci": [None, None]}
 
 
 # CLI -----------------------------------------------------------------------------------------
@@ -292,6 +294,7 @@ def test_cli_platoon_process_and_vehicle_under_test(trained, tmp_path):
     assert vut["vehicle"] == 1 and vut["params"] == {"time_gap": 1.8}
     assert metrics["platoon"] == ["ACC", "QR", "QR"] and "log" not in {
         r["policy"] for r in metrics["summary"]}
+    assert all(r["ade_mean"] is None for r in metrics["summary"])  # no log to compare with
     assert [(r["policy"], r["alpha"]) for r in vut["safety"]] == [
         ("QR", 0.5), ("QR", 0.75), ("QR", 0.95), ("QR", 0.99), ("IDM", None)]
     a, b = (pd.read_parquet(o / "trajectories.parquet") for o in outs.values())

@@ -113,17 +113,18 @@ class EgoPolicy:
         a = np.asarray(self.ego.act(obs.v.copy(), obs.gap.copy(), obs.v_lead.copy()),
                        dtype=np.float64)
         if a.shape != obs.v.shape or not np.isfinite(a).all():
-            raise TailqError(f"rollout.ego: {self.name}.act returned {_describe(a)} for"
-                             f" {len(obs.v)} vehicles; it must return {len(obs.v)} finite"
-                             " accelerations (m/s^2)")
+            raise TailqError(f"rollout.ego: {self.name}.act returned {_describe(a, obs.rows)}"
+                             f" at step {obs.step} for {len(obs.v)} vehicles; it must return"
+                             f" {len(obs.v)} finite accelerations (m/s^2)")
         return a
 
 
-def _describe(a: np.ndarray) -> str:
-    if a.shape != (a.size,) or a.ndim != 1:
+def _describe(a: np.ndarray, rows: np.ndarray) -> str:
+    """What is wrong with an output, naming the first bad vehicle's row (r M + j)."""
+    if a.shape != rows.shape:
         return f"an array of shape {a.shape}"
     bad = np.flatnonzero(~np.isfinite(a))
-    return f"{a[bad[0]]} at row {bad[0]}" if len(bad) else f"{a.size} values"
+    return f"{a[bad[0]]} for row {rows[bad[0]]}"
 
 
 def load_ego(path: str, params: dict | None = None) -> EgoPolicy:

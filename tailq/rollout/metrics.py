@@ -14,14 +14,15 @@ __all__ = ["THW_LOW", "rollout_metrics", "summarise", "final_quantile_metrics"]
 THW_LOW = 0.5  # s, the time headway below which a follower counts as tailgating
 
 
-def rollout_metrics(ro: Rollouts, sc: Scenarios) -> pd.DataFrame:
+def rollout_metrics(ro: Rollouts, sc: Scenarios, logged: bool = True) -> pd.DataFrame:
     """One row per vehicle of each rollout: ``collided``, ``min_dhw`` (m), ``min_ttc`` (s,
     closing steps only, NaN if never closing), ``thw_low_share`` (share of reached steps with
     THW < 0.5 s), ``ade``/``fde`` (m, front vs the logged follower's; vehicle 1 only, FDE NaN
-    after a collision), ``s_final`` (m, NaN if the episode ended early), and the string
-    stability against the vehicle ahead (the head for vehicle 1) over the steps this vehicle
-    reached: ``peak_decel`` (m/s^2), ``speed_dev`` (m/s·√s, the L2 norm of v(t) - v(0)) and
-    their ratios to the vehicle ahead's, ``peak_decel_ratio`` and ``speed_dev_ratio``.
+    after a collision; NaN with ``logged=False``, a scripted head the logged follower never
+    followed), ``s_final`` (m, NaN if the episode ended early), and the string stability
+    against the vehicle ahead (the head for vehicle 1) over the steps this vehicle reached:
+    ``peak_decel`` (m/s^2), ``speed_dev`` (m/s·√s, the L2 norm of v(t) - v(0)) and their
+    ratios to the vehicle ahead's, ``peak_decel_ratio`` and ``speed_dev_ratio``.
     """
     valid = ro.valid  # (A, K+1)
     log_s = sc.follower_front[ro.scenario]  # (A, K+1)
@@ -32,7 +33,7 @@ def rollout_metrics(ro: Rollouts, sc: Scenarios) -> pd.DataFrame:
         min_ttc = np.where(max_closing > 0, 1.0 / max_closing, np.nan)
     reached = valid.sum(axis=1)
     crashed = ro.crashed
-    first = ro.vehicle == 1
+    first = (ro.vehicle == 1) & logged
     full = valid[:, -1]
     stability = _string_stability(ro, sc)
     return pd.DataFrame({
@@ -119,7 +120,7 @@ def summarise(per_rollout: pd.DataFrame) -> list[dict]:
 
 def final_quantile_metrics(
     sampled: pd.DataFrame, compared: dict[str, pd.DataFrame], sc: Scenarios,
-    alphas: list[float],
+    alphas: list[float], logged: bool = True,
 ) -> dict:
     """Quantile metrics of the final positions from sampled rollouts, per vehicle.
 
@@ -136,22 +137,25 @@ def final_quantile_metrics(
     above alpha (the paper's observation); a persistent level process spreads it out. With
     several vehicles, ``by_vehicle`` repeats these per vehicle (the first gap's level is one
     minus its position's: the head replays the same trajectory in every rollout).
+    ``logged=False`` (a scripted head) leaves the comparisons with the log out.
     """
     log_final = sc.follower_front[:, -1]
     finals = {key: f[np.isfinite(f)] for key, f in (
         (key, g["s_final"].to_numpy()) for key, g in sampled.groupby(["scenario", "vehicle"]))}
-    usable = [i for (i, j), f in finals.items() if j == 1 and len(f)]
+    usable = [i for (i, j), f in finals.items() if j == 1 and len(f)] if logged else []
     ranks = np.array([_mid_rank(finals[i, 1], log_final[i]) for i in usable])
     fde = [None] * len(alphas)
     if usable:
         q = np.array([np.quantile(finals[i, 1], alphas) for i in usable])  # (U, L) m
         fde = pinball(log_final[usable][:, None], q[:, :, None], alphas).mean(axis=(0, 2)).tolist()
+    first = (sampled["vehicle"] == 1).to_numpy()
     ended = ~np.isfinite(sampled["s_final"].to_numpy())
     result = {
         "scenarios": len(usable),
-        "samples_collided": int(sampled["collided"].sum()),
-        "samples_ended_early": int(ended.sum()),
-        "samples": int((sampled["vehicle"] == 1).sum()),
+        # counted over vehicle 1, the logged follower
+        "samples_collided": int(sampled.loc[first, "collided"].sum()),
+        "samples_ended_early": int(ended[first].sum()),
+        "samples": int(first.sum()),
         "quantile_fde": {str(a): f for a, f in zip(alphas, fde, strict=True)},
         "log_rank_mean": float(ranks.mean()) if len(ranks) else None,
         "log_rank_coverage": {str(a): float((ranks <= a).mean()) if len(ranks) else None

@@ -11,7 +11,7 @@ __all__ = ["ego_safety", "scenario_bootstrap"]
 
 
 def scenario_bootstrap(
-    values: np.ndarray, scenario: np.ndarray, stat, n_boot: int = 500, ci: float = 0.95,
+    values: np.ndarray, scenario: np.ndarray, stat, *, n_boot: int = 500, ci: float = 0.95,
     seed: int = 0,
 ) -> tuple[float | None, float | None, float | None]:
     """A statistic of rollout values and its percentile CI, resampling whole scenarios.
@@ -30,6 +30,8 @@ def scenario_bootstrap(
     if not keep.any():
         return None, None, None
     values, scenario = values[keep], scenario[keep]
+    if n_boot <= 0:
+        return float(stat(values)), None, None
     ids, block = np.unique(scenario, return_inverse=True)
     members = [values[block == b] for b in range(len(ids))]
     rng = np.random.default_rng(seed)
@@ -75,9 +77,10 @@ def ego_safety(per_rollout: pd.DataFrame, position: int, n_boot: int = 500,
         rear_ttc = rear["min_ttc"].to_numpy(np.float64)
         ttc = np.fmin(ego["min_ttc"].to_numpy(np.float64), rear_ttc)
         scenario = ego.index.get_level_values("scenario").to_numpy()
-        median = scenario_bootstrap(ttc, scenario, np.median, n_boot, seed=seed)
-        p05 = scenario_bootstrap(ttc, scenario, lambda x: np.quantile(x, 0.05), n_boot, seed)
-        rear_median = scenario_bootstrap(rear_ttc, scenario, np.median, n_boot, seed=seed)
+        median = scenario_bootstrap(ttc, scenario, np.median, n_boot=n_boot, seed=seed)
+        p05 = scenario_bootstrap(ttc, scenario, lambda x: np.quantile(x, 0.05), n_boot=n_boot,
+                                 seed=seed)
+        rear_median = scenario_bootstrap(rear_ttc, scenario, np.median, n_boot=n_boot, seed=seed)
         out.append({
             "policy": policy, "alpha": None if np.isnan(alpha) else float(alpha),
             "rollouts": len(ego), "scenarios": int(len(np.unique(scenario))),

@@ -183,10 +183,12 @@ def run(cfg: DictConfig) -> Path:
             results.append(simulate(sc, arm.drivers, arm.scenario,
                                     feature_set=prepared.feature_set, alpha=arm.alpha,
                                     sample=arm.sample, name=arm.name, on_step=bar.advance))
-    if not events and r.leader == "log":  # a scripted head has no logged ground truth
+    logged = not events and r.leader == "log"  # a scripted head has no logged ground truth
+    if logged:
         results.append(log_rollouts(sc))
 
-    per_rollout = pd.concat([rollout_metrics(ro, sc) for ro in results], ignore_index=True)
+    per_rollout = pd.concat([rollout_metrics(ro, sc, logged) for ro in results],
+                            ignore_index=True)
     table = summarise(per_rollout)
     policy = per_rollout["policy"]
     sampled = per_rollout[policy.str.endswith("-sampled")]
@@ -211,7 +213,8 @@ def run(cfg: DictConfig) -> Path:
         if r.mode == "process" else None,
         "summary": table,
         "final_position_quantiles": final_quantile_metrics(
-            sampled, compared, sc, [float(a) for a in r.alphas]) if len(sampled) else None,
+            sampled, compared, sc, [float(a) for a in r.alphas], logged)
+        if len(sampled) else None,
         "vehicle_under_test": {
             "class": str(r.ego), "params": _params(r.ego_params),
             "position": str(r.ego_position), "vehicle": ego_position,
