@@ -54,6 +54,10 @@ BENCHES = [
     ("safety", "an ACC under test among learned tail drivers", "benchmarks.bench_safety",
      ["--recordings", "1", "--minutes", "2", "--scenarios", "5", "--samples", "2"] if QUICK
      else [], True),
+    ("levels", "the level a final position reaches: constant α vs α processes",
+     "benchmarks.bench_levels",
+     ["--recordings", "1", "--minutes", "2", "--scenarios", "5", "--samples", "4"] if QUICK
+     else [], True),
     ("rollout", "rollout engines: highway-env vs batched", "benchmarks.bench_rollout",
      ["--scenarios", "5", "--repeats", "1", "--platoon-rollouts", "200", "--highway-rollouts", "2"]
      if QUICK else [], False),

@@ -188,7 +188,7 @@ def _levels_reached(other: pd.DataFrame, finals: dict, vehicle: int) -> dict:
             "median": float(np.median(levels)) if ok else None,
             "q05": float(np.quantile(levels, 0.05)) if ok else None,
             "q95": float(np.quantile(levels, 0.95)) if ok else None,
-            # beyond the samples' central 90 %: 0.1 if the rollouts were draws like them
+            # beyond the samples' central 90 %: about 0.1 for draws like them (4/33 of 32 samples)
             "outside_90": float(np.mean((levels < 0.05) | (levels > 0.95))) if ok else None,
             "minus_alpha_mean": float(levels.mean() - a) if ok else None,
             "rollouts": len(levels)}
