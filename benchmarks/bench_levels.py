@@ -2,31 +2,20 @@
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import io
-import json
 import tempfile
 from pathlib import Path
 
 import torch
 
-from benchmarks.bench_models import _train
-from benchmarks.bench_training import _prepared
-from tailq.config import compose
+from benchmarks.common import quiet_rollout, rollout_parser, trained_qr
 
 ALPHAS = (0.5, 0.95, 0.99)
 RHOS = (0.0, 0.9, 0.99, 1.0)
 
 
 def _rollout(run_dir: Path, tmp: Path, overrides: list[str]) -> dict:
-    from tailq.rollout.task import run
-
-    with contextlib.redirect_stdout(io.StringIO()):  # its tables would end up in the section
-        out = run(compose("rollout", [f"run={run_dir}", f"paths.root={tmp}", "progress=false",
-                                      "rollout.plot_scenarios=0", "rollout.baseline_idm=false",
-                                      *overrides]))
-    return json.loads((out / "metrics.json").read_text())["final_position_quantiles"]
+    return quiet_rollout(run_dir, tmp, ["rollout.baseline_idm=false", *overrides])[
+        "final_position_quantiles"]
 
 
 def _row(label: str, reached: dict) -> str:
@@ -43,9 +32,7 @@ def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, s
               f"rollout.alphas=[{','.join(map(str, ALPHAS))}]"]
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        prepared = _prepared(tmp, recordings, minutes, dataset)
-        with contextlib.redirect_stdout(io.StringIO()):
-            qr = _train(tmp, prepared.path, ["method=qr"], None, None)["run_dir"]
+        qr = trained_qr(tmp, recordings, minutes, dataset)
         torch.set_num_threads(threads)  # training pinned one thread per job
         fixed = _rollout(qr, tmp, [*common, "rollout.mode=both"])
         rows = [_row("constant α", fixed["fixed_level_reached"])]
@@ -69,12 +56,5 @@ def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, s
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--recordings", type=int, default=3)
-    p.add_argument("--minutes", type=float, default=10.0)
-    p.add_argument("--dataset", help="a prepared dataset directory instead of generated data")
-    p.add_argument("--scenarios", type=int, default=200)
-    p.add_argument("--samples", type=int, default=32)
-    p.add_argument("--threads", type=int, default=2)
-    a = p.parse_args()
+    a = rollout_parser(__doc__, scenarios=200, samples=32).parse_args()
     print(main(a.recordings, a.minutes, a.dataset, a.scenarios, a.samples, a.threads))

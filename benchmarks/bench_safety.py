@@ -2,19 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import io
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from benchmarks.bench_models import _train
-from benchmarks.bench_training import _prepared
-from tailq.config import compose
+from benchmarks.common import quiet_rollout, rollout_parser, trained_qr
 
 RHOS = (0.0, 0.9, 1.0)
 # the repeatable safety test: the head brakes hard at t = 3 s while the platoon follows
@@ -30,13 +24,8 @@ PLACEMENTS = [
 
 
 def _rollout(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
-    from tailq.rollout.task import run
-
     start = time.perf_counter()
-    with contextlib.redirect_stdout(io.StringIO()):  # its tables would end up in the section
-        out = run(compose("rollout", [f"run={run_dir}", f"paths.root={tmp}", "progress=false",
-                                      "rollout.plot_scenarios=0", *overrides]))
-    return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start
+    return quiet_rollout(run_dir, tmp, overrides), time.perf_counter() - start
 
 
 def _cell(stat: dict, fmt: str) -> str:
@@ -49,9 +38,7 @@ def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, s
     lines = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        prepared = _prepared(tmp, recordings, minutes, dataset)
-        with contextlib.redirect_stdout(io.StringIO()):
-            qr = _train(tmp, prepared.path, ["method=qr"], None, None)["run_dir"]
+        qr = trained_qr(tmp, recordings, minutes, dataset)
         torch.set_num_threads(threads)  # training pinned one thread per job
         for title, position, params, alphas in PLACEMENTS:
             common = [f"rollout.scenarios={scenarios}", f"rollout.followers={followers}",
@@ -93,14 +80,8 @@ def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, s
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--recordings", type=int, default=3)
-    p.add_argument("--minutes", type=float, default=10.0)
-    p.add_argument("--dataset", help="a prepared dataset directory instead of generated data")
-    p.add_argument("--scenarios", type=int, default=250)
-    p.add_argument("--samples", type=int, default=6)
+    p = rollout_parser(__doc__, scenarios=250, samples=6)
     p.add_argument("--followers", type=int, default=5)
-    p.add_argument("--threads", type=int, default=2)
     a = p.parse_args()
     print(main(a.recordings, a.minutes, a.dataset, a.scenarios, a.samples, a.followers,
                a.threads))

@@ -1,12 +1,18 @@
-"""Helpers shared by the benchmarks: timing subprocesses with their peak memory, table rows."""
+"""Benchmark helpers: timed subprocesses, table rows, quiet training and rollouts."""
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import io
+import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
-__all__ = ["timed_subprocess", "python", "markdown_row"]
+__all__ = ["timed_subprocess", "python", "markdown_row", "rollout_parser", "trained_qr",
+           "quiet_rollout"]
 
 python = sys.executable
 
@@ -35,4 +41,35 @@ def timed_subprocess(args: list[str], env: dict | None = None) -> tuple[float, f
     return float(seconds), float(rss_mb)
 
 
+def rollout_parser(doc: str, scenarios: int, samples: int) -> argparse.ArgumentParser:
+    """The options of the rollout studies: the data, the scenarios and samples, the threads."""
+    p = argparse.ArgumentParser(description=doc)
+    p.add_argument("--recordings", type=int, default=3)
+    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--dataset", help="a prepared dataset directory instead of generated data")
+    p.add_argument("--scenarios", type=int, default=scenarios)
+    p.add_argument("--samples", type=int, default=samples)
+    p.add_argument("--threads", type=int, default=2)
+    return p
 
+
+def trained_qr(tmp: Path, recordings: int, minutes: float, dataset: str | None) -> Path:
+    """A QR run with the default trainer on generated data (or ``dataset``), silently."""
+    from benchmarks.bench_models import _train
+    from benchmarks.bench_training import _prepared
+
+    prepared = _prepared(tmp, recordings, minutes, dataset)
+    with contextlib.redirect_stdout(io.StringIO()):
+        return _train(tmp, prepared.path, ["method=qr"], None, None)["run_dir"]
+
+
+def quiet_rollout(run_dir: Path, tmp: Path, overrides: list[str]) -> dict:
+    """``tailq rollout`` in-process without figures; its metrics.json. Its tables are not
+    printed: they would end up in the benchmark's section."""
+    from tailq.config import compose
+    from tailq.rollout.task import run
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        out = run(compose("rollout", [f"run={run_dir}", f"paths.root={tmp}", "progress=false",
+                                      "rollout.plot_scenarios=0", *overrides]))
+    return json.loads((out / "metrics.json").read_text())
