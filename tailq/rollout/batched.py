@@ -8,7 +8,6 @@ import numpy as np
 
 from tailq.data.features import FEATURE_SETS
 from tailq.rollout.dynamics import (
-    Observation,
     from_action,
     limit_acceleration,
     net_gap,
@@ -84,7 +83,7 @@ def simulate_batched(
             sel = np.flatnonzero(np.isin(obs.rows % m, positions) & alive.ravel()[obs.rows])
             if not len(sel):
                 continue
-            sub = _subset(obs, sel)
+            sub = obs.subset(sel)
             a.ravel()[sub.rows] = limit_acceleration(policy.act(sub), sub.v, dt)
         a = speed_clip(from_action(to_action(a)), v)
         a = np.where(alive, a, np.nan)
@@ -96,8 +95,3 @@ def simulate_batched(
             on_step(len(acting))
     return rec.out
 
-
-def _subset(obs: Observation, keep: np.ndarray) -> Observation:
-    """The observation of the rows at indices ``keep``."""
-    return Observation(rows=obs.rows[keep], step=obs.step, features=obs.features[keep],
-                       gap=obs.gap[keep], v=obs.v[keep], v_lead=obs.v_lead[keep])

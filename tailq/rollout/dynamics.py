@@ -40,6 +40,11 @@ class Observation:
     v: np.ndarray  # m/s, follower speed
     v_lead: np.ndarray  # m/s, leader speed
 
+    def subset(self, keep: np.ndarray) -> Observation:
+        """The observation of the rows at indices (or where the mask) ``keep``."""
+        return Observation(rows=self.rows[keep], step=self.step, features=self.features[keep],
+                           gap=self.gap[keep], v=self.v[keep], v_lead=self.v_lead[keep])
+
 
 def limit_acceleration(
     a: np.ndarray, v: np.ndarray, dt: float, accel_range: tuple[float, float] = ACCEL_RANGE,

@@ -13,7 +13,6 @@ from tailq.data.features import FEATURE_SETS
 from tailq.rollout.dynamics import (
     ACCEL_RANGE,
     SPEED_RANGE,
-    Observation,
     limit_acceleration,
     net_gap,
     observe,
@@ -171,8 +170,7 @@ def simulate_highway(
             for policy, positions in groups:
                 sel = np.flatnonzero(np.isin(live, positions) & alive[live])
                 if len(sel):
-                    sub = Observation(rows=obs.rows[sel], step=k, features=obs.features[sel],
-                                      gap=obs.gap[sel], v=obs.v[sel], v_lead=obs.v_lead[sel])
+                    sub = obs.subset(sel)
                     a[live[sel]] = limit_acceleration(policy.act(sub), sub.v, dt)
             env.step(tuple(to_action(a[j : j + 1]) for j in range(m)))
             acting = np.flatnonzero(alive)
