@@ -16,6 +16,13 @@ pip="$work/venv/bin/pip"
 "$pip" wheel --quiet --no-deps --wheel-dir "$work/dist" "$repo"
 wheel=$(ls "$work"/dist/tailq-*.whl)
 echo "built $(basename "$wheel")"
+"$python" - "$wheel" <<'PY'
+import sys, zipfile
+names = zipfile.ZipFile(sys.argv[1]).namelist()
+missing = [n for n in ("tailq/py.typed", "LICENSE") if not any(x.endswith(n) for x in names)]
+if missing:
+    sys.exit(f"error: the wheel lacks {missing}")
+PY
 "$pip" install --quiet "$wheel"
 
 echo "== installed: the pipeline from $work/run"
