@@ -231,6 +231,9 @@ class CalibrateConfig:
     fraction: float = field(default=0.2, metadata=rule(between(0, 1, open_lo=True, open_hi=True)))
     bins: int = field(default=0, metadata=rule(at_least(0)))  # > 0: Mondrian, by feature `by`
     by: str = "thw"
+    # one score per calibration vehicle (a row drawn at random: vehicles are exchangeable, their
+    # rows are not), or every row (more scores, no guarantee on rows clustered by vehicle)
+    unit: str = field(default="vehicle", metadata=rule(one_of("vehicle", "row")))
 
 
 @dataclass

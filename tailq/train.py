@@ -360,10 +360,19 @@ def run(cfg: DictConfig) -> Path:
     if cfg.calibrate.name == "conformal":  # set aside before training, never trained on
         held = torch.tensor(calibration_rows(prepared, float(cfg.calibrate.fraction),
                                              int(cfg.trainer.seed)))
-        calibration = tuple(t[held] for t in train)
+        # balance=oversample appends its repeats after the original rows: they are fitted
+        # (if not held), never calibrated on, so each calibration row counts once
+        once = held & (torch.arange(len(held)) < int(prepared.manifest["rows"]["train"]))
+        calibration = tuple(t[once] for t in train)
+        units = None
+        if cfg.calibrate.get("unit", "row") == "vehicle":  # runs saved before it: rows
+            keys = prepared.frame("train", ["recording_id", "vehicle_id"])[once.numpy()]
+            units = np.unique(keys.to_numpy(np.int64), axis=0, return_inverse=True)[1].ravel()
+        calibration = (*calibration, units)
         train = tuple(t[~held] for t in train)
         # Mondrian bins split the rows further: that is checked when they are known
-        check_calibration(len(calibration[0]), cfg.quantiles.levels)
+        check_calibration(len(calibration[0]) if units is None else int(units.max()) + 1,
+                          cfg.quantiles.levels, "row" if units is None else "vehicle")
     train, val = _place([train, _tensors(prepared, "val")], device)
     if resume_state is not None:
         return _train_into(run_dir, cfg, model, prepared, train, val, calibration, resume_state)
@@ -419,8 +428,8 @@ def _train_into(run_dir: Path, cfg: DictConfig, model: QuantileModel, prepared: 
         best, *val, lower=float(cfg.tail.lower), upper=float(cfg.tail.upper),
         inner=float(cfg.tail.inner), min_exceedances=int(cfg.tail.min_exceedances))
     summary["calibration"] = None if calibration is None else fit_calibration(
-        best, *calibration, levels, prepared.feature_names, int(cfg.calibrate.bins),
-        str(cfg.calibrate.by))
+        best, *calibration[:2], levels, prepared.feature_names, int(cfg.calibrate.bins),
+        str(cfg.calibrate.by), units=calibration[2])
     atomic_write_json(run_dir / "summary.json", summary)
     Console().print(f"{summary['name']} on {prepared.feature_set}: best epoch"
                     f" {summary['best_epoch']} of {state['epoch']}, val pinball " + " ".join(

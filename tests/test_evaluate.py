@@ -136,7 +136,8 @@ def test_oracle_as_model_has_ratio_one_and_misspecified_above(tmp_path):
         assert ratio["value"] > (1.0 - 1e-6 if key == "0.5" else 1.01), key
     assert all(r["value"] > 1.01 for r in shifted["oracle_ratio"].values())
     assert oracle["rows_excluded"] == len(range(0, 20_000, 7))
-    assert oracle["rows"] + oracle["rows_excluded"] == exact["rows"] == 20_000
+    assert oracle["rows"] + oracle["rows_excluded"] == 20_000
+    assert (oracle["rows"], oracle["rows_excluded"]) == (exact["rows"], exact["rows_excluded"])
     # The exact model is calibrated: coverage within sampling error of nominal.
     for key, cov in exact["coverage"].items():
         assert abs(cov["error"]) < 4 * np.sqrt(float(key) * (1 - float(key)) / 20_000) + 1e-3

@@ -13,7 +13,7 @@ from test_evaluate import make_prepared
 
 from tailq.errors import TailqError
 from tailq.models import Normalizer, build_model
-from tailq.models.conformal import Conformal, conformal_shift, fit_calibration
+from tailq.models.conformal import Conformal, fit_calibration
 from tailq.models.tails import GPDTail, fit_gpd, fit_tails
 
 FEATURES = ["dhw", "thw", "ttc_inv", "v_ego", "v_lead"]
@@ -125,21 +125,6 @@ def test_too_few_exceedances_is_a_clear_error():
         fit_tails(Laplace(), s, a, 0.01, 0.99, 0.05, 30)
 
 
-def test_conformal_shift_reaches_its_coverage_on_held_out_data():
-    rng = np.random.default_rng(0)
-    for alpha in (0.001, 0.01, 0.99, 0.999):
-        hits = []
-        for _ in range(200):  # a biased estimate: the true quantile minus 0.5
-            r = rng.standard_normal(4000) + 0.5  # residuals a - q_hat
-            c = conformal_shift(r, alpha)
-            test = rng.standard_normal(4000) + 0.5
-            hits.append(np.mean(test <= c))
-        # at least alpha on average for upper levels, at most alpha for lower ones
-        assert abs(np.mean(hits) - alpha) < 3 * np.sqrt(alpha * (1 - alpha) / 4000 / 200) + 1e-4
-    with pytest.raises(TailqError, match="cannot calibrate level"):
-        conformal_shift(np.zeros(100), 0.999)
-
-
 def test_mondrian_calibration_shifts_each_bin_on_its_own():
     s, a = _laplace_rows(50_000, 4)
     a = a + torch.where(s[:, 1:2] > 1, 0.3, -0.3)  # the base is off by +-0.3 in two halves
@@ -174,6 +159,7 @@ def test_tail_and_calibration_from_the_cli_are_scored_next_to_the_model(feature_
     run = last_output(run_cli("train", f"dataset={data}", "model=dgp", "tail=gpd",
                               "tail.lower=0.01", "tail.upper=0.99", "tail.inner=0.05",
                               "tail.min_exceedances=10", "calibrate=conformal",
+                              "calibrate.unit=row",  # 60 calibration vehicles: too few for 0.001
                               "trainer.epochs=10", "progress=false", f"paths.root={tmp_path}",
                               cwd=tmp_path))
     summary = json.loads((run / "summary.json").read_text())

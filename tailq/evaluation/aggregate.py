@@ -111,7 +111,7 @@ class BootstrapColumns:
 
 def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.ndarray,
                  prepared: Prepared, boot: BootstrapColumns,
-                 oracle: OracleScore | None) -> dict:
+                 oracle: OracleScore | None, excluded: int = 0) -> dict:
     """One method's entry of metrics.json (``docs/metrics.md``); its ``{value, ci}`` items are
     filled by ``boot.run``.
 
@@ -119,12 +119,13 @@ def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.n
         method: The method; its summary gives ``model``, ``coupling`` and ``table_rank``.
         plan: The levels it was scored at.
         store: Its per-vehicle sums (``pin``, ``cov``, ``cross``, ``in``, ``width``, ``crps``,
-            ``pin_clean``, ``qerr``), each (V, ...).
+            ``qerr``), each (V, ...).
         v: The number of vehicles.
-        n: The rows per vehicle, (V,).
+        n: The rows scored per vehicle, (V,).
         prepared: The dataset scored.
         boot: Where the ratios to resample are scheduled.
         oracle: The oracle's sums, for the ratio, or None.
+        excluded: The override rows left out of every metric.
     """
     actions, total = prepared.action_names, n.sum()
     pin, cov = store.get("pin", v), store.get("cov", v)  # (V, L, D)
@@ -138,7 +139,8 @@ def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.n
         "table_rank": summary.get("table_rank", getattr(method.model, "table_rank", None)),
         "feature_set": prepared.feature_set, "dataset": str(prepared.path.resolve()),
         "fingerprint": prepared.fingerprint, "actions": actions,
-        "rows": int(total), "vehicles": v, "levels": plan.levels, "note": plan.note,
+        "rows": int(total), "rows_excluded": excluded, "vehicles": v, "levels": plan.levels,
+        "note": plan.note,
         "pinball": {}, "pinball_per_dim": {a: {} for a in actions},
         "coverage": {}, "coverage_per_dim": {a: {} for a in actions}, "intervals": {},
         "crossing_rate": store.get("cross", v).sum() / total,
@@ -171,18 +173,17 @@ def method_entry(method: Method, plan: Plan, store: VehicleSums, v: int, n: np.n
         for j, name in enumerate(actions):
             boot.add(crps[:, j], n, entry["crps"]["per_dim"], name)
     if oracle is not None:
-        clean = store.get("pin_clean", v)  # (V, L, D)
-        qerr, governed = store.get("qerr", v), oracle.clean_rows(v)  # (V, L, D), (V,)
+        qerr = store.get("qerr", v)  # (V, L, D)
         entry["oracle_ratio"], entry["quantile_error"] = {}, {}
         entry["quantile_error_per_dim"] = {a: {} for a in actions}
         for i, alpha in enumerate(plan.levels):
             key = level_key(alpha)
-            boot.add(clean[:, i].mean(-1), oracle.pinball_sums(alpha, v),
+            boot.add(pin[:, i].mean(-1), oracle.pinball_sums(alpha, v),
                      entry["oracle_ratio"], key)
-            boot.add(qerr[:, i].mean(-1), governed, entry["quantile_error"], key)
+            boot.add(qerr[:, i].mean(-1), n, entry["quantile_error"], key)
             for j, name in enumerate(actions):
                 if len(actions) > 1:
-                    boot.add(qerr[:, i, j], governed, entry["quantile_error_per_dim"][name], key)
+                    boot.add(qerr[:, i, j], n, entry["quantile_error_per_dim"][name], key)
         if len(actions) == 1:
             entry["quantile_error_per_dim"][actions[0]] = entry["quantile_error"]
     return entry

@@ -29,10 +29,9 @@ def dataset_oracle(prepared: Prepared) -> Any:
 
 
 class OracleScore:
-    """Per-vehicle sums of the oracle's pinball loss and coverage at every configured level.
-
-    Rows flagged ``override`` (the generator's collision avoidance) do not follow the
-    oracle's law: they are left out of these sums, and of the models' losses in the ratio.
+    """Per-vehicle sums of the oracle's pinball loss and coverage at every configured level,
+    on the rows every method is scored on (not the override rows: they do not follow the
+    oracle's law).
 
     Arguments:
         oracle: An object with ``quantiles(features, alphas, a_cond, feature_set)`` giving the
@@ -43,25 +42,18 @@ class OracleScore:
     def __init__(self, oracle: Any, levels: list[float]) -> None:
         self.oracle, self.levels, self.sums = oracle, levels, VehicleSums()
 
-    def add(self, s: np.ndarray, a: np.ndarray, clean: np.ndarray, feature_set: str,
+    def add(self, s: np.ndarray, a: np.ndarray, feature_set: str,
             blocks: VehicleBlocks) -> np.ndarray:
-        """Add one batch: states (N, F), actions (N, D), rows not overridden (N,); returns the
-        exact quantiles (N, L, D) at the configured levels (dim j > 0 given the true actions
-        before it)."""
+        """Add one batch: states (N, F), actions (N, D); returns the exact quantiles (N, L, D)
+        at the configured levels (dim j > 0 given the true actions before it)."""
         q = np.asarray(self.oracle.quantiles(s, np.asarray(self.levels), a, feature_set))
-        keep = clean[:, None, None]
-        self.sums.add("n_clean", clean.astype(float), blocks)
-        self.sums.add("pin", pinball(a, q, self.levels) * keep, blocks)
-        self.sums.add("cov", covered(a, q) & keep, blocks)
+        self.sums.add("pin", pinball(a, q, self.levels), blocks)
+        self.sums.add("cov", covered(a, q), blocks)
         return q
 
     def columns(self, levels: list[float]) -> list[int]:
         """The indices of ``levels`` (a method's) among the configured ones."""
         return [level_index(alpha, self.levels) for alpha in levels]
-
-    def clean_rows(self, v: int) -> np.ndarray:
-        """The rows the oracle governs, per vehicle (V,)."""
-        return self.sums.get("n_clean", v)
 
     def pinball_sums(self, alpha: float, v: int) -> np.ndarray:
         """The per-vehicle sums (V,) of the oracle's loss at ``alpha``, averaged over dims."""
@@ -70,25 +62,27 @@ class OracleScore:
             raise ValueError(f"{alpha} is not among the oracle's levels {self.levels}")
         return self.sums.get("pin", v)[:, i].mean(-1)
 
-    def entry(self, v: int, rows: int, prepared: Prepared, boot: BootstrapColumns) -> dict:
-        """The oracle's entry of metrics.json; ``rows`` counts the excluded rows too."""
-        actions, n_clean = prepared.action_names, self.sums.get("n_clean", v)
-        pin, cov = self.sums.get("pin", v), self.sums.get("cov", v).sum(0) / n_clean.sum()
+    def entry(self, v: int, n: np.ndarray, excluded: int, prepared: Prepared,
+              boot: BootstrapColumns) -> dict:
+        """The oracle's entry of metrics.json: ``n`` rows scored per vehicle (V,), ``excluded``
+        override rows left out."""
+        actions = prepared.action_names
+        pin, cov = self.sums.get("pin", v), self.sums.get("cov", v).sum(0) / n.sum()
         entry: dict[str, Any] = {
             "name": "oracle",
             "generator": (prepared.manifest.get("oracle") or {}).get("generator"),
             "feature_set": prepared.feature_set, "dataset": str(prepared.path.resolve()),
             "fingerprint": prepared.fingerprint, "actions": actions, "levels": self.levels,
-            "rows": int(n_clean.sum()), "rows_excluded": rows - int(n_clean.sum()),
+            "rows": int(n.sum()), "rows_excluded": excluded,
             "pinball": {}, "pinball_per_dim": {a: {} for a in actions}, "coverage": {},
             "coverage_per_dim": {a: {} for a in actions},
         }
         for i, alpha in enumerate(self.levels):
             key = level_key(alpha)
-            boot.add(pin[:, i].mean(-1), n_clean, entry["pinball"], key)
+            boot.add(pin[:, i].mean(-1), n, entry["pinball"], key)
             entry["coverage"][key] = {"value": cov[i].mean(), "error": cov[i].mean() - alpha}
             for j, name in enumerate(actions):
-                boot.add(pin[:, i, j], n_clean, entry["pinball_per_dim"][name], key)
+                boot.add(pin[:, i, j], n, entry["pinball_per_dim"][name], key)
                 entry["coverage_per_dim"][name][key] = {"value": cov[i, j],
                                                         "error": cov[i, j] - alpha}
         return entry

@@ -41,8 +41,7 @@ def _model_dtype(model: Any) -> torch.dtype:
 
 
 def _add_batch(store: VehicleSums, plan: Plan, a: np.ndarray, q: np.ndarray,
-               clean: np.ndarray | None, blocks: VehicleBlocks,
-               exact: np.ndarray | None = None) -> None:
+               blocks: VehicleBlocks, exact: np.ndarray | None = None) -> None:
     """Add one batch of a method's quantiles ``q`` (N, A, D) at ``plan.alphas()``; ``exact``
     (N, L, D) are the oracle's quantiles at ``plan.levels``, where the data has an oracle."""
     q_lv = q[:, [plan.index(x) for x in plan.levels]]  # (N, L, D)
@@ -58,10 +57,8 @@ def _add_batch(store: VehicleSums, plan: Plan, a: np.ndarray, q: np.ndarray,
         store.add("width", width, blocks)
     if plan.grid:
         store.add("crps", M.crps_from_quantiles(a, q[:, len(plan.sorted_alphas):]), blocks)
-    if clean is not None:
-        store.add("pin_clean", pin * clean[:, None, None], blocks)
     if exact is not None:
-        store.add("qerr", np.abs(q_lv - exact) * clean[:, None, None], blocks)
+        store.add("qerr", np.abs(q_lv - exact), blocks)
 
 
 def score_dataset(
@@ -74,8 +71,11 @@ def score_dataset(
         methods: The models, all taking this dataset's features.
         settings: Levels, intervals, CRPS grid and bootstrap settings.
         oracle: The dataset's exact quantile function (the interface of :class:`OracleScore`),
-            or None. Rows flagged ``override`` are excluded from both the oracle's and the
-            models' losses in the ratio.
+            or None.
+
+    Rows flagged ``override`` (the generator's corrections, never in train, val or a
+    calibration part) are left out of every metric; the entries count them in
+    ``rows_excluded``.
 
     Returns:
         The method entries, the oracle entry (or None) and the paired differences, as in
@@ -93,35 +93,42 @@ def score_dataset(
         raise TailqError(f"{path}: the {settings.subset} split is empty")
     dtypes = [_model_dtype(m.model) for m in methods]
     device = settings.device
+    excluded = 0  # override rows
 
     with progress(f"evaluate {prepared.path.name}", total=n_rows, unit="rows",
                   enabled=bool(settings.progress)) as bar, torch.no_grad():
         for frame in prepared.batches(settings.subset, settings.batch_rows,
                                       columns + (["override"] if has_override else [])):
+            if has_override:
+                flagged = frame["override"].to_numpy(bool)
+                excluded += int(flagged.sum())
+                bar.advance(int(flagged.sum()))
+                frame = frame[~flagged]
+                if len(frame) == 0:
+                    continue
             blocks = VehicleBlocks.of(index(frame["recording_id"].to_numpy(),
                                             frame["vehicle_id"].to_numpy()), len(index))
             s = frame[features].to_numpy(np.float64, copy=True)  # (N, F), writable for torch
             a = frame[actions].to_numpy(np.float64, copy=True)  # (N, D) m/s²
             rows.add("n", np.ones(len(s)), blocks)
-            clean, exact = None, None
-            if truth is not None:
-                clean = ~frame["override"].to_numpy(bool) if has_override else np.ones(
-                    len(s), bool)
-                exact = truth.add(s, a, clean, prepared.feature_set, blocks)  # (N, L, D)
+            exact = None if truth is None else truth.add(s, a, prepared.feature_set,
+                                                         blocks)  # (N, L, D)
             for method, plan, store, dtype in zip(methods, plans, sums, dtypes, strict=True):
                 q = method.model.quantiles(
                     _tensor(s, dtype, device), _tensor(plan.alphas(), dtype, device),
                     _tensor(a, dtype, device) if len(actions) > 1 else None)
-                _add_batch(store, plan, a, q.double().cpu().numpy(), clean, blocks,
+                _add_batch(store, plan, a, q.double().cpu().numpy(), blocks,
                            None if exact is None else exact[:, truth.columns(plan.levels)])
             bar.advance(len(s))
 
     v = len(index)
+    if v == 0:
+        raise TailqError(f"{path}: every row of the {settings.subset} split is an override row")
     n = rows.get("n", v)  # (V,) rows per vehicle
     boot = BootstrapColumns()
-    entries = [method_entry(method, plan, store, v, n, prepared, boot, truth)
+    entries = [method_entry(method, plan, store, v, n, prepared, boot, truth, excluded)
                for method, plan, store in zip(methods, plans, sums, strict=True)]
-    oracle_entry = None if truth is None else truth.entry(v, int(n.sum()), prepared, boot)
+    oracle_entry = None if truth is None else truth.entry(v, n, excluded, prepared, boot)
     diffs = differences(methods, plans, sums, v, n, settings.baseline, boot)
     boot.run(settings, index.order())
     return json_safe(entries), json_safe(oracle_entry), json_safe(diffs)

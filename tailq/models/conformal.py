@@ -1,4 +1,4 @@
-"""Split-conformal calibration of quantile levels: finite-sample shifts from held-out rows."""
+"""Split-conformal calibration of quantile levels: finite-sample shifts from held-out vehicles."""
 
 from __future__ import annotations
 
@@ -13,30 +13,35 @@ from torch import Tensor, nn
 from tailq.errors import TailqError
 from tailq.models.base import as_alphas, held_out_quantiles, level_index
 
-__all__ = ["check_calibration", "conformal_shift", "fit_calibration", "Conformal"]
+__all__ = ["check_calibration", "conformal_shift", "one_row_per_unit", "fit_calibration",
+           "Conformal"]
 
 
-def check_calibration(n: int, levels: Sequence[float]) -> None:
-    """Refuse, before any training, levels that ``n`` calibration rows cannot calibrate.
+def check_calibration(n: int, levels: Sequence[float], unit: str = "row") -> None:
+    """Refuse, before any training, levels that ``n`` calibration units (``unit``: ``row`` or
+    ``vehicle``) cannot calibrate.
 
     Example:
         >>> check_calibration(1000, [0.001, 0.5, 0.999])
     """
     for alpha in levels:
-        _rank(n, float(alpha))
+        _rank(n, float(alpha), unit)
 
 
-def _rank(n: int, alpha: float) -> int:
+def _rank(n: int, alpha: float, unit: str = "row") -> int:
     rank = round((n + 1) * alpha, 9)  # no ceil of 90.00000000000001
     k = math.ceil(rank) if alpha >= 0.5 else math.floor(rank)
     if not 1 <= k <= n:
-        raise TailqError(f"calibrate=conformal: {n} calibration rows cannot calibrate level"
-                         f" {alpha:g} (it needs at least {math.ceil(1 / min(alpha, 1 - alpha))});"
-                         " raise calibrate.fraction or drop the level")
+        raise TailqError(f"calibrate=conformal: {n} calibration {unit}s cannot calibrate level"
+                         f" {alpha:g} (it needs at least"
+                         f" {math.ceil(round(1 / min(alpha, 1 - alpha), 9)) - 1});"
+                         " raise calibrate.fraction or drop the level"
+                         + (" (calibrate.unit=row calibrates rows, without the guarantee on"
+                            " rows clustered by vehicle)" if unit == "vehicle" else ""))
     return k
 
 
-def conformal_shift(residuals: np.ndarray, alpha: float) -> float:
+def conformal_shift(residuals: np.ndarray, alpha: float, unit: str = "row") -> float:
     r"""The shift :math:`c` of a quantile estimate :math:`\hat q_\alpha` after which, for a new
     row exchangeable with the ``residuals`` :math:`r_i = a_i - \hat q_\alpha(s_i)`,
     :math:`P(a \le \hat q_\alpha + c) \ge \alpha` (levels ≥ 0.5) or
@@ -44,7 +49,7 @@ def conformal_shift(residuals: np.ndarray, alpha: float) -> float:
 
     :math:`c` is the :math:`\lceil (n+1)\alpha \rceil`-th smallest residual above the median
     level and the :math:`\lfloor (n+1)\alpha \rfloor`-th below it (Romano et al. 2019, one side
-    at a time).
+    at a time). ``unit`` names what a residual is, for the refusal.
 
     Example:
         >>> r = np.arange(1.0, 100.0)  # n = 99
@@ -52,7 +57,24 @@ def conformal_shift(residuals: np.ndarray, alpha: float) -> float:
         (90.0, 10.0)
     """
     r = np.sort(np.asarray(residuals, dtype=np.float64))
-    return float(r[_rank(len(r), alpha) - 1])
+    return float(r[_rank(len(r), alpha, unit) - 1])
+
+
+def one_row_per_unit(units: np.ndarray, seed: int = 0) -> np.ndarray:
+    """The index of one row drawn uniformly from each unit's rows, units in sorted order (U,).
+
+    The draw depends only on the unit labels and ``seed``, never on the rows' values, so the
+    drawn rows of exchangeable units are exchangeable with a random row of a new unit.
+
+    Example:
+        >>> rows = one_row_per_unit(np.array([7, 3, 7, 7, 3]))
+        >>> np.array([7, 3, 7, 7, 3])[rows].tolist()
+        [3, 7]
+    """
+    order = np.argsort(units, kind="stable")
+    _, start, count = np.unique(units[order], return_index=True, return_counts=True)
+    pick = np.random.default_rng(seed).random(len(count))  # (U,) in [0, 1)
+    return order[start + (pick * count).astype(np.int64)]
 
 
 def _bin_of(values: np.ndarray, edges: Sequence[float]) -> np.ndarray:
@@ -62,15 +84,24 @@ def _bin_of(values: np.ndarray, edges: Sequence[float]) -> np.ndarray:
 @torch.no_grad()
 def fit_calibration(model: Any, s: Tensor, a: Tensor, levels: Sequence[float],
                     feature_names: Sequence[str], bins: int = 0, by: str = "thw",
+                    units: np.ndarray | None = None, seed: int = 0,
                     batch: int = 65_536) -> dict:
     """Conformal shifts of ``model``'s quantiles at ``levels``, per action dim, from the
     calibration rows ``(s, a)`` (never used in training); with ``bins`` > 0, per group of
     ``bins`` equal-count bins of the feature ``by`` (Mondrian conformal).
 
+    With ``units`` (N,), the vehicle of each row, the scores are one row per vehicle
+    (:func:`one_row_per_unit` with ``seed``): rows of one vehicle are not exchangeable, the
+    vehicles are. Without, every row is a score (the guarantee then needs exchangeable rows).
+
     Returns:
         The calibration as :class:`Conformal` takes it (JSON-ready).
     """
     levels = sorted(float(x) for x in levels)
+    n_rows = len(s)
+    if units is not None:
+        pick = torch.from_numpy(one_row_per_unit(np.asarray(units), seed))
+        s, a = s[pick], a[pick]
     q = held_out_quantiles(model, s, a, levels, batch).numpy()  # (N, L, D)
     r = a.double().numpy()[:, None, :] - q  # (N, L, D) m/s^2
     edges: list[float] = []
@@ -81,10 +112,12 @@ def fit_calibration(model: Any, s: Tensor, a: Tensor, levels: Sequence[float],
         x = s[:, list(feature_names).index(by)].double().numpy()
         edges = np.unique(np.quantile(x, np.arange(1, bins) / bins)).tolist()
         group = _bin_of(x, edges)
-    shifts = [[[conformal_shift(r[group == g, i, j], alpha) for j in range(r.shape[2])]
+    unit = "row" if units is None else "vehicle"
+    shifts = [[[conformal_shift(r[group == g, i, j], alpha, unit) for j in range(r.shape[2])]
                for i, alpha in enumerate(levels)] for g in range(len(edges) + 1)]
     return {"kind": "conformal", "levels": levels, "by": by if bins > 0 else None,
-            "edges": edges, "shifts": shifts, "rows": len(s)}  # shifts: (G, L, D)
+            "edges": edges, "shifts": shifts, "unit": unit, "rows": n_rows,
+            "scores": len(s)}  # shifts: (G, L, D)
 
 
 class Conformal(nn.Module):
