@@ -80,8 +80,8 @@ def test_the_shifted_quantile_covers_exactly_its_rank_over_n_plus_one():
 def _clustered(rng: np.random.Generator, vehicles: int) -> tuple[torch.Tensor, torch.Tensor,
                                                                  np.ndarray]:
     """Rows (s, a, vehicle) of ``vehicles`` drivers with a strong per-driver effect:
-    a = b_v + e, b_v ~ N(0, 3^2), e ~ N(0, 1), 5 to 39 rows each."""
-    counts = rng.integers(5, 40, vehicles)
+    a = b_v + e, b_v ~ N(0, 3^2), e ~ N(0, 1), 1 to 99 rows each."""
+    counts = rng.integers(1, 100, vehicles)
     vehicle = np.repeat(np.arange(vehicles), counts)
     a = rng.normal(0, 3, vehicles)[vehicle] + rng.standard_normal(len(vehicle))
     return torch.zeros(len(a), 5), torch.from_numpy(a)[:, None], vehicle
@@ -90,10 +90,11 @@ def _clustered(rng: np.random.Generator, vehicles: int) -> tuple[torch.Tensor, t
 def test_vehicle_calibration_covers_a_new_vehicle_with_its_textbook_spread_on_clustered_data():
     # A new vehicle's random row is N(0, 10) whatever its row count: the shift c covers it
     # with probability Phi(c / sqrt(10)), which over calibration draws must be
-    # Beta(k, n + 1 - k) with n = the vehicles. Pooling every row (calibrate.unit=row) gives
-    # 0.9855 at 0.99 and 1.6x this spread.
+    # Beta(k, n + 1 - k) with n = the vehicles. Pooling every row (calibrate.unit=row, the
+    # old scheme) misses: 0.9880 at 0.99 and 0.0118 at 0.01 over 800 draws (7-8 standard
+    # errors off), and 4x the spread ~10,000 exchangeable rows would have.
     rng = np.random.default_rng(2)
-    n, draws, levels = 199, 800, [0.01, 0.99]
+    n, draws, levels = 199, 1200, [0.01, 0.99]
     cov = []
     for seed in range(draws):
         s, a, vehicle = _clustered(rng, n)
