@@ -23,6 +23,7 @@ from tailq.evaluation.plan import Method, Settings
 from tailq.evaluation.scoring import score_dataset
 from tailq.models.conformal import conformal_shift, fit_calibration
 
+torch.set_num_threads(1)  # thousands of small calibrations: threads only lose under load
 LEVELS = (0.001, 0.01, 0.05, 0.1, 0.25, 0.3, 0.49, 0.5, 0.51, 0.75, 0.9, 0.95, 0.99, 0.999)
 
 
