@@ -26,7 +26,7 @@ def _cells(entry: dict, key: str, levels: list[float]) -> list[float | None]:
 
 
 def main(recordings: int, minutes: float, dataset: str | None, methods: list[str],
-         tail: list[str]) -> str:
+         tail: list[str], calibrate: list[str]) -> str:
     from tailq.evaluation.evaluate import run as evaluate
 
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -35,7 +35,8 @@ def main(recordings: int, minutes: float, dataset: str | None, methods: list[str
         # every method twice: with a GPD tail (all the training vehicles), and calibrated
         # (80 % of them train, 20 % calibrate)
         runs = [_train(tmp, prepared.path, [f"method={m}", *extra], None, None)["run_dir"]
-                for extra in (["tail=gpd", *tail], ["calibrate=conformal"]) for m in methods]
+                for extra in (["tail=gpd", *tail], ["calibrate=conformal", *calibrate])
+                for m in methods]
         direct = _train(tmp, prepared.path, ["method=qr", "quantiles=extreme"], None, None)
         levels = sorted({*EXTREME, *PAPER_LEVELS})
         out = evaluate(compose("evaluate", [
@@ -61,7 +62,8 @@ def main(recordings: int, minutes: float, dataset: str | None, methods: list[str
     return "\n".join([
         f"Known-truth set: {n_train:,} rows in the train split. Each method trained twice: with"
         " `tail=gpd` (on every training vehicle; the tail fitted on the validation split), and"
-        " with `calibrate=conformal` (80 % of the vehicles train, 20 % calibrate); QR also"
+        " with `calibrate=conformal` (80 % of the vehicles train, 20 % calibrate;"
+        f" {' '.join(f'`{c}`' for c in calibrate) or 'one score per calibration vehicle'}); QR also"
         " directly at the extreme levels (`quantiles=extreme`). Defaults otherwise; test split,"
         " override rows excluded.", "",
         "Quantile error to the oracle, mean |q̂ − q| (m/s²), at levels beyond the paper's (–: the"
@@ -85,7 +87,10 @@ if __name__ == "__main__":
     parser.add_argument("--dataset", help="a prepared dataset to use instead of generating one")
     parser.add_argument("--methods", nargs="*", default=METHODS)
     parser.add_argument("--tail", nargs="*", default=[], help="tail.* overrides (less data)")
+    parser.add_argument("--calibrate", nargs="*", default=[],
+                        help="calibrate.* overrides (fewer than 999 calibration vehicles)")
     args = parser.parse_args()
     with contextlib.redirect_stdout(sys.stderr):  # training logs are not the result
-        result = main(args.recordings, args.minutes, args.dataset, args.methods, args.tail)
+        result = main(args.recordings, args.minutes, args.dataset, args.methods, args.tail,
+                      args.calibrate)
     print(result)

@@ -92,8 +92,8 @@ def test_vehicle_calibration_covers_a_new_vehicle_with_its_textbook_spread_on_cl
     # A new vehicle's random row is N(0, 10) whatever its row count: the shift c covers it
     # with probability Phi(c / sqrt(10)), which over calibration draws must be
     # Beta(k, n + 1 - k) with n = the vehicles. Pooling every row (calibrate.unit=row, the
-    # old scheme) misses: 0.9880 at 0.99 and 0.0118 at 0.01 over 800 draws (7-8 standard
-    # errors off), and 4x the spread ~10,000 exchangeable rows would have.
+    # old scheme) misses: 0.9880 at 0.99 and 0.0118 at 0.01 (9-10 standard errors off), with
+    # 6x the spread ~10,000 exchangeable rows would have.
     rng = np.random.default_rng(2)
     n, draws, levels = 199, 1200, [0.01, 0.99]
     cov = []
