@@ -359,6 +359,9 @@ class RolloutSection:
     leader: str = field(default="log", metadata=rule(one_of(*LEADERS)))
     events: list[LeaderEventConfig] = field(default_factory=list)
     bootstrap: int = field(default=500, metadata=rule(at_least(0)))  # CI resamples of scenarios
+    # s from the start that the string-stability ratios leave out: rollouts and platoon copies
+    # start at the logged gap, not the controller's equilibrium (the ACC needs ~30 s to settle)
+    settle_s: float = field(default=0.5, metadata=rule(at_least(0)))
 
     @staticmethod
     def cross_check(node: DictConfig) -> list[tuple[str, str]]:
@@ -372,6 +375,13 @@ class RolloutSection:
             if not OmegaConf.is_missing(e, "start") and e.start >= node.duration:
                 problems.append(("events", f"event {i} starts at {e.start} s, not within"
                                  f" {{prefix}}duration={node.duration} s"))
+            elif not OmegaConf.is_missing(e, "start") and e.start < node.settle_s:
+                problems.append(("events", f"event {i} starts at {e.start} s, before"
+                                 f" {{prefix}}settle_s={node.settle_s} s: the string-stability"
+                                 " ratios would leave its onset out"))
+        if node.settle_s >= node.duration:
+            problems.append(("settle_s", f"must be below {{prefix}}duration={node.duration} s:"
+                             " the string-stability ratios are measured after it"))
         if node.policy == "idm" and node.mode not in ("fixed", "both"):
             problems.append(("mode", "the IDM baseline has no levels; use"
                              " {prefix}policy=model"))

@@ -244,7 +244,7 @@ def test_ego_output_is_checked(scenarios):
 def test_ego_safety_attributes_collisions():
     rows = []
     for scenario, (ego_hit, rear_hit, ttc) in enumerate(
-            [(False, True, 0.5), (False, False, 3.0), (True, False, 1.0), (False, False, np.nan)]):
+            [(False, True, 0.5), (False, False, 3.0), (True, False, 1.0), (False, False, np.inf)]):
         rows += [{"policy": "QR", "alpha": 0.9, "scenario": scenario, "sample": 0, "vehicle": 1,
                   "collided": ego_hit, "min_ttc": 4.0, "s_final": np.nan if ego_hit else 1.0},
                  {"policy": "QR", "alpha": 0.9, "scenario": scenario, "sample": 0, "vehicle": 2,
@@ -255,7 +255,9 @@ def test_ego_safety_attributes_collisions():
     assert out["cut_short"]["rate"] == 0.0
     assert out["collision"]["ci"][0] <= 0.5 <= out["collision"]["ci"][1]
     assert out["min_ttc_median"]["value"] == pytest.approx(2.0)  # of 0.5, 3, 1, 4
-    assert out["rear_min_ttc_median"]["value"] == pytest.approx(1.0)  # of 0.5, 3, 1
+    # of 0.5, 3, 1 and inf (never closing in), not 1 as with the inf left out
+    assert out["rear_min_ttc_median"]["value"] == pytest.approx(2.0)
+    assert out["closing"]["rate"] == 1.0 and out["rear_closing"]["rate"] == 0.75
     lo, hi = out["min_ttc_p05"]["ci"]  # a 95 % interval over resampled scenarios
     assert lo == pytest.approx(0.5) and hi == pytest.approx(3.0, abs=0.5)
     (bare,) = ego_safety(pd.DataFrame(rows), position=1, n_boot=0)  # rollout.bootstrap=0

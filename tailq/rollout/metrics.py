@@ -9,20 +9,22 @@ from tailq.evaluation.metrics import pinball
 from tailq.rollout.scenarios import Scenarios
 from tailq.rollout.trajectories import Rollouts
 
-__all__ = ["THW_LOW", "rollout_metrics", "summarise", "final_quantile_metrics"]
+__all__ = ["THW_LOW", "rollout_metrics", "inf_quantile", "summarise", "final_quantile_metrics"]
 
 THW_LOW = 0.5  # s, the time headway below which a follower counts as tailgating
 
 
-def rollout_metrics(ro: Rollouts, sc: Scenarios, logged: bool = True) -> pd.DataFrame:
+def rollout_metrics(ro: Rollouts, sc: Scenarios, logged: bool = True,
+                    settle_s: float = 0.0) -> pd.DataFrame:
     """One row per vehicle of each rollout: ``collided``, ``min_dhw`` (m), ``min_ttc`` (s,
-    closing steps only, NaN if never closing), ``thw_low_share`` (share of reached steps with
+    closing steps only, +inf if never closing), ``thw_low_share`` (share of reached steps with
     THW < 0.5 s), ``ade``/``fde`` (m, front vs the logged follower's; vehicle 1 only, FDE NaN
     after a collision; NaN with ``logged=False``, a scripted head the logged follower never
     followed), ``s_final`` (m, NaN if the episode ended early), and the string stability
-    against the vehicle ahead (the head for vehicle 1) over the steps this vehicle reached:
-    ``peak_decel`` (m/s^2), ``speed_dev`` (m/s·√s, the L2 norm of v(t) - v(0)) and their
-    ratios to the vehicle ahead's, ``peak_decel_ratio`` and ``speed_dev_ratio``.
+    against the vehicle ahead (the head for vehicle 1) over the steps this vehicle reached from
+    ``settle_s`` (s) on: ``peak_decel`` (m/s^2), ``speed_dev`` (m/s·√s, the L2 norm of v(t)
+    about its mean over those steps) and their ratios to the vehicle ahead's over the same
+    steps, ``peak_decel_ratio`` and ``speed_dev_ratio`` (NaN if it reached none).
     """
     valid = ro.valid  # (A, K+1)
     log_s = sc.follower_front[ro.scenario]  # (A, K+1)
@@ -30,12 +32,12 @@ def rollout_metrics(ro: Rollouts, sc: Scenarios, logged: bool = True) -> pd.Data
     closing = np.where(valid & (ro.ttc_inv > 0), ro.ttc_inv, np.nan)
     with np.errstate(all="ignore"):
         max_closing = np.nanmax(np.where(np.isnan(closing), -np.inf, closing), axis=1)
-        min_ttc = np.where(max_closing > 0, 1.0 / max_closing, np.nan)
+        min_ttc = np.where(max_closing > 0, 1.0 / max_closing, np.inf)
     reached = valid.sum(axis=1)
     crashed = ro.crashed
     first = (ro.vehicle == 1) & logged
     full = valid[:, -1]
-    stability = _string_stability(ro, sc)
+    stability = _string_stability(ro, sc, settle_s)
     return pd.DataFrame({
         "scenario": ro.scenario.astype(np.int32),
         "policy": ro.policy,
@@ -56,9 +58,13 @@ def rollout_metrics(ro: Rollouts, sc: Scenarios, logged: bool = True) -> pd.Data
     })
 
 
-def _string_stability(ro: Rollouts, sc: Scenarios) -> dict[str, np.ndarray]:
-    """Peak deceleration and speed-deviation norm of each vehicle and of the one ahead."""
-    valid = ro.valid  # (A, K+1)
+def _string_stability(ro: Rollouts, sc: Scenarios, settle_s: float) -> dict[str, np.ndarray]:
+    """Peak deceleration and speed-deviation norm of each vehicle and of the one ahead, from
+    ``settle_s`` on: rollouts and platoon copies start at the logged gap, not at the
+    controller's equilibrium, and the way there is no disturbance passed down the platoon."""
+    first_step = int(np.ceil(settle_s / ro.dt - 1e-9))
+    after = np.arange(ro.valid.shape[1]) >= first_step  # (K+1,)
+    valid = ro.valid & after  # (A, K+1)
     head_v = sc.leader_v[ro.scenario]  # (A, K+1)
     head_a = np.diff(head_v, axis=1) / ro.dt  # (A, K)
     # the vehicle ahead of row i is row i - 1 within a rollout, the head for vehicle 1
@@ -66,13 +72,15 @@ def _string_stability(ro: Rollouts, sc: Scenarios) -> dict[str, np.ndarray]:
     first = (ro.vehicle == 1)[:, None]
     ahead_v = np.where(first, head_v, ro.v[prev])
     ahead_a = np.where(first, head_a, ro.a[prev, :-1])
-    acts = valid[:, 1:]  # (A, K) the steps with an applied acceleration
+    acts = ro.valid[:, 1:] & after[:-1]  # (A, K) the steps with an applied acceleration
 
     def peak(a: np.ndarray) -> np.ndarray:
         return np.max(np.where(acts, np.maximum(-a, 0.0), 0.0), axis=1)
 
     def dev(v: np.ndarray) -> np.ndarray:
-        d = np.where(valid, v - v[:, :1], 0.0)
+        n = np.maximum(valid.sum(axis=1, keepdims=True), 1)
+        # about the mean, not v(0): a vehicle that starts off its equilibrium speed settles
+        d = np.where(valid, v - np.where(valid, v, 0.0).sum(axis=1, keepdims=True) / n, 0.0)
         return np.sqrt((d**2).sum(axis=1) * ro.dt)
 
     own_peak, own_dev = peak(ro.a[:, :-1]), dev(ro.v)
@@ -95,9 +103,38 @@ def _median(x: pd.Series) -> float | None:
     return float(np.median(x)) if len(x) else None
 
 
+def inf_quantile(x: np.ndarray, q: float) -> float:
+    """The q-quantile of ``x`` interpolated linearly between order statistics (numpy's
+    default), +inf values ranking above every other: np.quantile returns NaN there.
+
+    Between a finite order statistic and +inf the interpolation is +inf, the limit of the
+    linear one: the median of a min TTC is +inf when at most half of the rollouts closed in.
+
+    Example:
+        >>> [inf_quantile(np.array(x), 0.5) for x in ([1.0, 2.0, np.inf], [2.0, np.inf])]
+        [2.0, inf]
+    """
+    x = np.sort(np.asarray(x, np.float64))
+    position = q * (len(x) - 1)
+    below = int(np.floor(position))
+    weight = position - below
+    if weight == 0.0:
+        return float(x[below])
+    lo, hi = x[below], x[below + 1]
+    return float(hi) if np.isinf(hi) else float(lo + weight * (hi - lo))
+
+
+def _ttc_median(x: pd.Series) -> float | None:
+    x = x.to_numpy(np.float64)
+    x = x[~np.isnan(x)]  # +inf stays: never closing in
+    return inf_quantile(x, 0.5) if len(x) else None
+
+
 def summarise(per_rollout: pd.DataFrame) -> list[dict]:
     """Aggregate per (policy, alpha, vehicle): rates, means and medians over rollouts
-    (NaN-aware); the string-stability ratios as medians (< 1: disturbances shrink)."""
+    (NaN-aware); the min TTC's median over every rollout, +inf where at most half of them
+    closed in, and ``closing_share``, those that did; the string-stability ratios as medians
+    (< 1: disturbances shrink)."""
     out = []
     keys = ["policy", "alpha", "vehicle", "driver"]
     for (policy, alpha, vehicle, driver), g in per_rollout.groupby(keys, dropna=False,
@@ -109,7 +146,8 @@ def summarise(per_rollout: pd.DataFrame) -> list[dict]:
             "collision_rate": float(g["collided"].mean()),
             "min_dhw_mean": _finite_mean(g["min_dhw"]),
             "min_dhw_min": float(g["min_dhw"].min()),
-            "min_ttc_median": _median(g["min_ttc"]),
+            "min_ttc_median": _ttc_median(g["min_ttc"]),
+            "closing_share": float(np.isfinite(g["min_ttc"].to_numpy(np.float64)).mean()),
             "thw_low_share_mean": _finite_mean(g["thw_low_share"]),
             "ade_mean": _finite_mean(g["ade"]), "fde_mean": _finite_mean(g["fde"]),
             "peak_decel_ratio_median": _median(g["peak_decel_ratio"]),

@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 
 from tailq.evaluation.metrics import bootstrap_ratio
+from tailq.rollout.metrics import inf_quantile
 
 __all__ = ["ego_safety", "scenario_bootstrap"]
 
@@ -17,7 +18,9 @@ def scenario_bootstrap(
     """A statistic of rollout values and its percentile CI, resampling whole scenarios.
 
     Rollouts of one scenario share its leader and start, so they are resampled together.
-    NaN values are left out (e.g. a min TTC that never closed).
+    NaN values are left out (a pair that does not exist); +inf values (a min TTC that never
+    closed in) are kept, so ``stat`` and the CI's percentiles must rank them above all
+    (:func:`~tailq.rollout.metrics.inf_quantile`).
 
     Example:
         >>> v = np.array([1.0, 2.0, 3.0, 4.0]); sc = np.array([0, 0, 1, 1])
@@ -26,19 +29,26 @@ def scenario_bootstrap(
         (2.5, True)
     """
     values, scenario = np.asarray(values, np.float64), np.asarray(scenario)
-    keep = np.isfinite(values)
+    keep = ~np.isnan(values)
     if not keep.any():
         return None, None, None
     values, scenario = values[keep], scenario[keep]
     if n_boot <= 0:
         return float(stat(values)), None, None
     ids, block = np.unique(scenario, return_inverse=True)
-    members = [values[block == b] for b in range(len(ids))]
+    order = np.argsort(block, kind="stable")
+    values = values[order]  # grouped by scenario
+    size = np.bincount(block, minlength=len(ids))  # (B,) rollouts per scenario
+    start = np.cumsum(size) - size  # (B,) where each scenario's rollouts begin
     rng = np.random.default_rng(seed)
-    draws = [stat(np.concatenate([members[b] for b in rng.integers(0, len(ids), len(ids))]))
-             for _ in range(n_boot)]
-    lo, hi = np.quantile(draws, [(1 - ci) / 2, (1 + ci) / 2])
-    return float(stat(values)), float(lo), float(hi)
+    draws = np.empty(n_boot)
+    for i in range(n_boot):
+        b = rng.integers(0, len(ids), len(ids))  # (B,) the scenarios drawn
+        # the drawn scenarios' rollouts, each one's index: its scenario's start + its rank
+        rank = np.arange(size[b].sum()) - np.repeat(np.cumsum(size[b]) - size[b], size[b])
+        draws[i] = stat(values[np.repeat(start[b], size[b]) + rank])
+    lo, hi = (inf_quantile(draws, q) for q in ((1 - ci) / 2, (1 + ci) / 2))
+    return float(stat(values)), lo, hi
 
 
 def _rate(flag: np.ndarray, scenario: np.ndarray, n_boot: int, seed: int) -> dict:
@@ -50,6 +60,13 @@ def _rate(flag: np.ndarray, scenario: np.ndarray, n_boot: int, seed: int) -> dic
     return {"rate": float(est[0]), "ci": [float(lo[0]), float(hi[0])]}
 
 
+def _ttc_stat(ttc: np.ndarray, scenario: np.ndarray, q: float, n_boot: int, seed: int) -> dict:
+    """The q-quantile of the min TTC over rollouts, +inf (never closing in) included."""
+    est, lo, hi = scenario_bootstrap(ttc, scenario, lambda x: inf_quantile(x, q), n_boot=n_boot,
+                                     seed=seed)
+    return {"value": est, "ci": [lo, hi]}
+
+
 def ego_safety(per_rollout: pd.DataFrame, position: int, n_boot: int = 500,
                seed: int = 0) -> list[dict]:
     """Per arm (policy, alpha): collisions and min TTC of the vehicle under test at
@@ -58,9 +75,11 @@ def ego_safety(per_rollout: pd.DataFrame, position: int, n_boot: int = 500,
     ``collision``: it hit the vehicle ahead or the vehicle behind hit it; ``rear_ended``: the
     latter only; ``cut_short``: its episode ended with a crash ahead of it (censored);
     ``min_ttc``: the smallest TTC of the two pairs it belongs to (its own to the
-    vehicle ahead, the one behind to it), NaN where neither closed; ``rear_min_ttc``: the
-    second pair's alone (the threat from behind). Rates and the median and 5th percentile of
-    the min TTC, with 95 % CIs resampling scenarios.
+    vehicle ahead, the one behind to it), +inf where neither closed in; ``closing``: the share
+    of rollouts where one did; ``rear_min_ttc`` and ``rear_closing``: the second pair's alone
+    (the threat from behind; None without a vehicle behind). Rates and the median and 5th
+    percentile of the min TTC over all rollouts, with 95 % CIs resampling scenarios; a
+    median is +inf when at most half of the rollouts closed in (null in metrics.json).
     """
     out = []
     for (policy, alpha), g in per_rollout.groupby(["policy", "alpha"], dropna=False,
@@ -74,21 +93,22 @@ def ego_safety(per_rollout: pd.DataFrame, position: int, n_boot: int = 500,
         own_hit = ego["collided"].to_numpy(bool)
         # a crash ahead of it ends its episode too: censored, not safe
         cut_short = ~own_hit & ~np.isfinite(ego["s_final"].to_numpy(np.float64))
-        rear_ttc = rear["min_ttc"].to_numpy(np.float64)
+        rear_ttc = rear["min_ttc"].to_numpy(np.float64)  # NaN: no vehicle behind
         ttc = np.fmin(ego["min_ttc"].to_numpy(np.float64), rear_ttc)
         scenario = ego.index.get_level_values("scenario").to_numpy()
-        median = scenario_bootstrap(ttc, scenario, np.median, n_boot=n_boot, seed=seed)
-        p05 = scenario_bootstrap(ttc, scenario, lambda x: np.quantile(x, 0.05), n_boot=n_boot,
-                                 seed=seed)
-        rear_median = scenario_bootstrap(rear_ttc, scenario, np.median, n_boot=n_boot, seed=seed)
+        behind = ~np.isnan(rear_ttc)
         out.append({
             "policy": policy, "alpha": None if np.isnan(alpha) else float(alpha),
             "rollouts": len(ego), "scenarios": int(len(np.unique(scenario))),
             "collision": _rate(own_hit | rear_hit, scenario, n_boot, seed),
             "rear_ended": _rate(rear_hit, scenario, n_boot, seed),
             "cut_short": _rate(cut_short, scenario, n_boot, seed),
-            "min_ttc_median": {"value": median[0], "ci": list(median[1:])},
-            "min_ttc_p05": {"value": p05[0], "ci": list(p05[1:])},
-            "rear_min_ttc_median": {"value": rear_median[0], "ci": list(rear_median[1:])},
+            "closing": _rate(np.isfinite(ttc), scenario, n_boot, seed),
+            "min_ttc_median": _ttc_stat(ttc, scenario, 0.5, n_boot, seed),
+            "min_ttc_p05": _ttc_stat(ttc, scenario, 0.05, n_boot, seed),
+            "rear_closing": _rate(np.isfinite(rear_ttc[behind]), scenario[behind], n_boot, seed)
+            if behind.any() else None,
+            "rear_min_ttc_median": _ttc_stat(rear_ttc, scenario, 0.5, n_boot, seed)
+            if behind.any() else None,
         })
     return out

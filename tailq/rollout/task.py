@@ -149,12 +149,12 @@ def _print(summary: list[dict], safety: list[dict] | None) -> None:
         return
     table = Table(title="vehicle under test (95 % CIs over scenarios)")
     for col in ("policy", "alpha", "rollouts", "collision", "rear-ended", "cut short",
-                "median min TTC s"):
+                "closing in", "median min TTC s"):
         table.add_column(col, justify="right")
     for r in safety:
         table.add_row(r["policy"], _fmt(r["alpha"]), str(r["rollouts"]),
                       *(_interval(r[k]["rate"], r[k]["ci"]) for k in ("collision", "rear_ended",
-                                                                      "cut_short")),
+                                                                      "cut_short", "closing")),
                       _interval(r["min_ttc_median"]["value"], r["min_ttc_median"]["ci"]))
     Console().print(table)
 
@@ -187,7 +187,7 @@ def run(cfg: DictConfig) -> Path:
     if logged:
         results.append(log_rollouts(sc))
 
-    per_rollout = pd.concat([rollout_metrics(ro, sc, logged) for ro in results],
+    per_rollout = pd.concat([rollout_metrics(ro, sc, logged, float(r.settle_s)) for ro in results],
                             ignore_index=True)
     table = summarise(per_rollout)
     policy = per_rollout["policy"]
