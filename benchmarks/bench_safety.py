@@ -29,8 +29,13 @@ def _rollout(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, floa
 
 
 def _cell(stat: dict, fmt: str) -> str:
+    """A rate or statistic and its CI; in metrics.json a min-TTC statistic of +∞ (too few
+    rollouts closed in) is null, shown as ∞."""
+    def show(x: float | None) -> str:
+        return "∞" if x is None else fmt.format(x)
+
     value, (lo, hi) = stat.get("value", stat.get("rate")), stat["ci"]
-    return "–" if value is None else f"{fmt.format(value)} [{fmt.format(lo)}, {fmt.format(hi)}]"
+    return f"{show(value)} [{show(lo)}, {show(hi)}]"
 
 
 def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, samples: int,
@@ -60,12 +65,14 @@ def main(recordings: int, minutes: float, dataset: str | None, scenarios: int, s
             lines += [f"**{title} {followers} QR drivers**, the head braking at −6 m/s² for 2 s"
                       f" from t = 3 s; {n} test-split scenarios × 10 s; process arms {samples}"
                       " drivers per scenario and level. Collision = the ACC hit or was hit; cut"
-                      " short = its episode ended with a crash ahead of it; min TTC of the"
-                      " pairs it belongs to; 95 % CIs resampling scenarios"
+                      " short = its episode ended with a crash ahead of it; closing in = one"
+                      " of the pairs it belongs to closed in; min TTC of those pairs over all"
+                      " rollouts, +∞ where neither closed in; 95 % CIs resampling scenarios"
                       f" ({seconds:.0f} s of rollouts).", ""]
             for key, name, fmt in (("collision", "collision rate", "{:.3f}"),
                                    ("rear_ended", "rear-ended", "{:.3f}"),
                                    ("cut_short", "cut short by a crash ahead", "{:.3f}"),
+                                   ("closing", "closing in", "{:.3f}"),
                                    ("min_ttc_median", "median min TTC (s)", "{:.2f}"),
                                    ("min_ttc_p05", "5 % min TTC (s)", "{:.2f}")):
                 lines += [f"| {name} | " + " | ".join(f"α = {a:g}" for a in alphas) + " |",
