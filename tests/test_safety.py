@@ -124,7 +124,8 @@ def _oscillating_head(gap0: float, v0: float, v: float, amplitude: float, omega:
 def test_string_stability_is_measured_after_the_start_transient():
     """The default ACC, string stable (|G(0.3i)| = 0.91), started at 1.3 times its equilibrium
     gap and 2 m/s below the head's mean speed, behind a head oscillating by 0.02 m/s: after
-    settling, each vehicle's ratios are |G(iω)| (over the whole rollout about v(0): 12, 42)."""
+    settling, each vehicle's ratios are |G(iω)|; vehicle 1's were 144 (speed, about v(0)) and
+    47 (peak deceleration) over the whole rollout."""
     acc, v, omega = ACC(), 20.0, 0.3
     h, k1, k2 = acc.time_gap, acc.k_gap, acc.k_speed
     gain = abs((k2 * 1j * omega + k1) / (-(omega**2) + (k2 + k1 * h) * 1j * omega + k1))
