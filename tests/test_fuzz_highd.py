@@ -6,12 +6,14 @@ accepts (a negative x, a new class name), in exactly that cell, which then holds
 
 from __future__ import annotations
 
+import itertools
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 from conftest import EDGE, TINY
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
@@ -206,3 +208,28 @@ def test_line_deletion_or_duplication(source, data):
         _names_file(got, name)
     else:
         _assert_same(got, src.reference)
+
+
+# The kinematic columns tailq reads: any two swapped (the fuzzer found precedingXVelocity <->
+# xAcceleration and xVelocity <-> yVelocity accepted) make a recording no vehicle could drive.
+KINEMATIC = ("x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
+             "precedingXVelocity")
+
+
+@pytest.mark.parametrize("source", sorted(SOURCES))
+@pytest.mark.parametrize(("a", "b"), list(itertools.combinations(KINEMATIC, 2)))
+def test_swapped_kinematic_columns_are_refused(source: str, a: str, b: str):
+    src = SOURCES[source]
+    lines = [line.split(b",") for line in _lines(src.files["01_tracks.csv"])]
+    i, j = lines[0].index(a.encode()), lines[0].index(b.encode())
+    for cells in lines[1:]:
+        cells[i], cells[j] = cells[j], cells[i]
+    with tempfile.TemporaryDirectory() as tmp:
+        for n, content in src.files.items():
+            (Path(tmp) / n).write_bytes(content)
+        (Path(tmp) / "01_tracks.csv").write_bytes(b"".join(b",".join(c) + b"\n" for c in lines))
+        with pytest.raises(InputError) as err:
+            read_recording(tmp, 1)
+    # the swapped column, or the one whose consistency with it fails
+    assert err.value.column in (a, b, "x", "y", "width", "precedingXVelocity"), str(err.value)
+    _names_file(err.value, "01_tracks.csv")

@@ -537,3 +537,132 @@ def test_truth_rows_match_the_tracks(edit, tmp_path: Path):
     with pytest.raises(InputError) as err:
         read_recording(root, 1)
     assert where in str(err.value) and what in str(err.value), str(err.value)
+
+
+# Physical plausibility: each fault is a mutation of the known-truth fixture, refused at the first
+# row it makes implausible, which the test finds from the mutated table itself. -----------------
+
+
+def _tiny_with(tmp_path: Path, mutate, src: Path = TINY) -> tuple[Path, pd.DataFrame]:
+    """A copy of a fixture (the tiny one: direction 2 only) whose tracks file ``mutate``
+    (df -> None) has rewritten."""
+    root = tmp_path / "copy"
+    shutil.copytree(src, root)
+    path = root / "01_tracks.csv"
+    df = pd.read_csv(path)
+    mutate(df)
+    df.to_csv(path, index=False, float_format="%.6f")
+    return root, df
+
+
+def _swap(a: str, b: str):
+    def mutate(df: pd.DataFrame) -> None:
+        df[a], df[b] = df[b].copy(), df[a].copy()
+    return mutate
+
+
+def _first(mask: pd.Series) -> int:
+    """File row (1 = first data line) of the first True; the fixture has no blank lines."""
+    assert mask.any()
+    return int(np.flatnonzero(mask.to_numpy())[0]) + 1
+
+
+def _refused(root: Path, column: str, row: int, what: str) -> InputError:
+    with pytest.raises(InputError) as err:
+        read_recording(root, 1)
+    assert (err.value.file, err.value.column, err.value.row) == (
+        str(root / "01_tracks.csv"), column, row), str(err.value)
+    assert what in str(err.value) and "\n" not in str(err.value)
+    return err.value
+
+
+def test_swapped_leader_speed_and_acceleration_is_refused(tmp_path: Path):
+    # the fuzzer's find: a_lon up to 34.8 m/s^2 and v_lead -6.3 m/s were accepted
+    root, df = _tiny_with(tmp_path, _swap("precedingXVelocity", "xAcceleration"))
+    _refused(root, "xAcceleration", _first(df.xAcceleration.abs() > 15.0), "limit ±15 m/s²")
+
+
+@pytest.mark.parametrize("src", [TINY, EDGE], ids=["direction2", "direction1"])
+def test_flipped_leader_speed_sign_is_refused(tmp_path: Path, src: Path):
+    def flip(df):
+        df["precedingXVelocity"] = -df["precedingXVelocity"]
+    root, df = _tiny_with(tmp_path, flip, src)
+    _refused(root, "precedingXVelocity", _first(df.precedingId != 0), "along the travel")
+
+
+def test_swapped_x_and_y_velocity_is_refused(tmp_path: Path):
+    # accepted before, and half the rows silently dropped as their THW left the filter
+    root, df = _tiny_with(tmp_path, _swap("xVelocity", "yVelocity"))
+    _refused(root, "yVelocity", _first(df.yVelocity.abs() > 10.0), "limit ±10 m/s")
+
+
+def test_a_track_at_40_m_s2_is_refused(tmp_path: Path):
+    vid = 13
+    def brake(df):
+        df.loc[df.id == vid, "xAcceleration"] = 40.0
+    root, df = _tiny_with(tmp_path, brake)
+    _refused(root, "xAcceleration", _first(df.id == vid), f"40 m/s² of vehicle {vid}")
+
+
+@pytest.mark.parametrize(("src", "vid"), [(TINY, 13), (EDGE, 1)],
+                         ids=["direction2", "direction1"])
+def test_reversed_speed_is_refused(tmp_path: Path, src: Path, vid: int):
+    def reverse(df):
+        df.loc[df.id == vid, "xVelocity"] *= -1
+    root, df = _tiny_with(tmp_path, reverse, src)
+    _refused(root, "xVelocity", _first(df.id == vid), f"travel of the vehicle {vid}")
+
+
+def test_leader_speed_disagreeing_with_the_leaders_row_is_refused(tmp_path: Path):
+    k = int(np.flatnonzero(pd.read_csv(TINY / "01_tracks.csv").precedingId != 0)[10])
+    def faster(df):
+        df.loc[k, "precedingXVelocity"] *= 1.1  # ~3 m/s, plausible on its own
+    root, df = _tiny_with(tmp_path, faster)
+    _refused(root, "precedingXVelocity", k + 1, "but the leader")
+
+
+def test_position_disagreeing_with_integrated_speed_is_refused(tmp_path: Path):
+    vid, jump = 13, None
+    def shift(df):
+        nonlocal jump
+        frames = df.loc[df.id == vid, "frame"].sort_values().to_numpy()
+        jump = int(frames[60])
+        df.loc[(df.id == vid) & (df.frame >= jump), "x"] += 10.0  # m, a 10 m jump
+    root, df = _tiny_with(tmp_path, shift)
+    # the first 1 s window (25 frames at 25 Hz) that spans the jump starts 25 frames before it
+    start = _first((df.id == vid) & (df.frame == jump - 25))
+    _refused(root, "x", start, f"from frame {jump - 25} to {jump}")
+
+
+def test_length_below_the_width_is_refused(tmp_path: Path):
+    root, df = _tiny_with(tmp_path, _swap("width", "height"))
+    _refused(root, "width", 1, "above its height")
+
+
+def test_realistic_noise_passes(tmp_path: Path):
+    """Box jitter beyond highD's (±0.3 m), a 3 % speed scale and a leader speed 0.5 m/s off,
+    on every row, stay inside the tolerances."""
+    rng = np.random.default_rng(0)
+    def noisy(df):
+        for col in ("x", "y"):
+            df[col] += rng.uniform(-0.3, 0.3, len(df))
+        for col in ("xVelocity", "precedingXVelocity"):
+            df[col] *= 1.03
+        df["precedingXVelocity"] += np.where(df.precedingId != 0, 0.5, 0.0)
+    root, df = _tiny_with(tmp_path, noisy)
+    assert len(read_recording(root, 1).tracks) == len(df)
+
+
+def test_implausible_track_cli_exit_2_one_line(tmp_path: Path):
+    root, df = _tiny_with(tmp_path, _swap("precedingXVelocity", "xAcceleration"))
+    out = tmp_path / "out"
+    proc = run_cli("prepare", "data=highd", f"data.root={root}", f"paths.root={out}",
+                   "progress=false", cwd=tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr
+    row = _first(df.xAcceleration.abs() > 15.0)
+    assert proc.stderr.strip().splitlines()[-1].endswith(
+        f"01_tracks.csv: column xAcceleration, row {row}: xAcceleration"
+        f" {df.xAcceleration.iat[row - 1]:g} m/s² of vehicle {df.id.iat[row - 1]} is beyond the"
+        " physical limit ±15 m/s²"), proc.stderr
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert not (out / "prepared").exists() or not any((out / "prepared").iterdir())

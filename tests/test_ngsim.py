@@ -180,6 +180,12 @@ def _broken(df: pd.DataFrame, case: str) -> tuple[pd.DataFrame, str, str]:
     if case == "across":
         df["Direction"] = np.where(df["Vehicle_ID"] == 1, 2, 4)
         return df, "Preceding", "Preceding 1 drives in Direction 2, vehicle 2 in Direction 4"
+    if case == "acceleration":  # 60 ft/s^2 = 18.3 m/s^2: inside the cell bound, not physical
+        df.loc[df["Vehicle_ID"] == 2, "v_Acc"] = -60.0
+        return df, "v_Acc", "-60 = -18.29 m/s² of vehicle 2 is not a physical acceleration"
+    if case == "length":  # 120 ft = 36.6 m: no road vehicle; the median stays a car's
+        df.loc[df["Vehicle_ID"] == 1, "v_length"] = 120.0
+        return df, "v_length", "120 = 36.58 m of vehicle 1 is not a road vehicle's"
     if case == "backwards":
         df.loc[df["Vehicle_ID"] == 3, "Local_Y"] = 400.0 - np.arange(FRAMES) * 9.0
         return df, "Local_Y", "decreases along its track"
@@ -187,7 +193,7 @@ def _broken(df: pd.DataFrame, case: str) -> tuple[pd.DataFrame, str, str]:
 
 
 CASES = ["gap", "duplicate", "total", "clock", "self", "absent", "class", "speed", "text",
-         "missing", "direction", "across", "backwards"]
+         "missing", "direction", "across", "backwards", "acceleration", "length"]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -267,6 +273,53 @@ def test_config_rules(tmp_path: Path) -> None:
 
     for override, key in (("data.frame_rate=0", "data.frame_rate"),
                           ("data.main_lanes=0", "data.main_lanes"),
-                          ("data.smoothing_s=-1", "data.smoothing_s")):
+                          ("data.smoothing_s=-1", "data.smoothing_s"),
+                          ("data.units=yards", "data.units")):
         with pytest.raises(TailqError, match=key):
             check(compose("prepare", ["data=ngsim", f"data.root={tmp_path}", override]))
+
+
+_LENGTHS = ("Local_X", "Local_Y", "Global_X", "Global_Y", "v_length", "v_Width", "v_Vel",
+            "v_Acc", "Space_Headway")  # every column in ft, ft/s or ft/s^2
+
+
+def _in_metres(df: pd.DataFrame) -> pd.DataFrame:
+    """The same traffic written in metres."""
+    return df.assign(**{c: df[c] * FT for c in _LENGTHS})
+
+
+def test_metres_read_as_feet_are_refused(tmp_path: Path) -> None:
+    # accepted before: median speed 9 m/s, cars 1.4 m long
+    path = _write(tmp_path, _in_metres(_traffic()))
+    with pytest.raises(InputError) as err:
+        _read(path)
+    # the vehicles sorted by id: 1 (a 12.2 m truck) is plausible as feet, 2 (a car) is not
+    first = int(np.flatnonzero(_traffic()["Vehicle_ID"] == 2)[0]) + 1
+    assert (err.value.file, err.value.column, err.value.row) == (str(path), "v_length", first)
+    assert "median vehicle length is 4.572 ft = 1.39 m" in str(err.value)
+    assert "the file looks like metres: set data.units=metres" in str(err.value)
+
+
+def test_feet_read_as_metres_are_refused(tmp_path: Path) -> None:
+    path = _write(tmp_path, _traffic())
+    with pytest.raises(InputError, match="looks like feet: set data.units=feet") as err:
+        _read(path, units="metres")
+    assert (err.value.column, err.value.row) == ("v_length", 1)
+
+
+def test_declared_metres_read_the_same_traffic(tmp_path: Path) -> None:
+    feet = _read(_write(tmp_path / "ft", _traffic())).rows
+    metres = _read(_write(tmp_path / "m", _in_metres(_traffic())), units="metres").rows
+    pd.testing.assert_frame_equal(metres, feet, atol=2e-3, rtol=0)
+
+
+def test_prepare_cli_refuses_metres_as_feet_in_one_line(tmp_path: Path) -> None:
+    data = tmp_path / "ngsim"
+    path = _write(data, _in_metres(_traffic()))
+    proc = run_cli("prepare", "data=ngsim", f"data.root={data}", f"paths.root={tmp_path / 'out'}",
+                   "progress=false", cwd=tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert f"{path}: column v_length, row 41: the median vehicle length" in last, proc.stderr
+    assert "set data.units=metres" in last and "Traceback" not in proc.stderr
+    assert not list((tmp_path / "out").rglob("*.parquet"))

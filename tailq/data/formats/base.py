@@ -11,7 +11,12 @@ import pandas as pd
 
 from tailq.errors import TailqError
 
-__all__ = ["TRACK_COLUMNS", "Tracks", "row_of", "Format", "FORMATS", "register", "get_format"]
+__all__ = [
+    "TRACK_COLUMNS", "Tracks", "row_of", "Format", "FORMATS", "register", "get_format",
+    "SPEED_MAX", "REVERSE_TOLERANCE", "LATERAL_SPEED_MAX", "ACCEL_MAX", "LENGTH_MIN",
+    "LENGTH_MAX", "LEADER_SPEED_TOLERANCE", "MOTION_WINDOW_S", "MOTION_TOLERANCE",
+    "MOTION_TOLERANCE_REL", "Motion", "motion_mismatch",
+]
 
 # The normalised track table every format produces (one row per vehicle and frame, sorted by
 # vehicle_id, frame), in SI units with longitudinal signs along the direction of travel and
@@ -33,6 +38,71 @@ TRACK_COLUMNS: dict[str, str] = {
     "lanes_left": "int64, lanes to the left in the direction of travel",
     "lanes_right": "int64, lanes to the right in the direction of travel",
 }
+
+
+# Physical limits of road vehicles, in SI units, that every reader applies after converting its
+# file's units (docs/data.md, "Physical plausibility"). They are far outside what real traffic
+# does, so measurement noise passes, and close enough that a swapped or sign-flipped column, a
+# unit mistake or an absurd track does not.
+SPEED_MAX = 70.0  # m/s along travel (252 km/h)
+REVERSE_TOLERANCE = 1.0  # m/s a speed may point against travel: jitter of a near-stop
+LATERAL_SPEED_MAX = 10.0  # m/s; a lane change moves sideways at about 1 m/s
+ACCEL_MAX = 15.0  # m/s^2 longitudinal; tyres grip up to about 1 g (9.8 m/s^2)
+LENGTH_MIN, LENGTH_MAX = 1.5, 30.0  # m; a motorcycle is about 2 m, a road train 25 m
+LEADER_SPEED_TOLERANCE = 1.0  # m/s between a leader's speed in its follower's row and its own
+# Position against integrated speed: over MOTION_WINDOW_S (a track's end cuts it short) the
+# advance of the position must match the trapezoid integral of the speed within
+# MOTION_TOLERANCE + MOTION_TOLERANCE_REL * |integral|: a metre of box jitter at each end and
+# 5 % of smoothing lag pass; a speed column that is not the position's derivative does not.
+MOTION_WINDOW_S = 1.0  # s
+MOTION_TOLERANCE = 2.0  # m
+MOTION_TOLERANCE_REL = 0.05
+
+
+@dataclass
+class Motion:
+    """The first row whose position disagrees with its integrated speed (see
+    :func:`motion_mismatch`), in the arrays' order."""
+
+    row: int  # the window's first row
+    end: int  # its last row
+    advance: float  # m, position[end] - position[row]
+    integral: float  # m, the trapezoid integral of the speed from row to end
+
+
+def motion_mismatch(vehicle: np.ndarray, position: np.ndarray, speed: np.ndarray,
+                    frame_rate: float) -> Motion | None:
+    """Where a track's position and speed disagree (None where nowhere).
+
+    Rows are sorted by vehicle and frame with consecutive frames; ``position`` (m) and
+    ``speed`` (m/s) share one axis and sign. Each row is compared with the row
+    :data:`MOTION_WINDOW_S` later, or its track's last row.
+
+    Example:
+        >>> vehicle, speed = np.ones(4, np.int64), np.full(4, 10.0)
+        >>> motion_mismatch(vehicle, np.array([0.0, 1.0, 2.0, 3.0]), speed, 10.0) is None
+        True
+        >>> motion_mismatch(vehicle, np.array([0.0, 1.0, 6.0, 7.0]), speed, 10.0).row
+        0
+    """
+    n = len(vehicle)
+    if n < 2:
+        return None
+    dt = 1.0 / frame_rate  # s
+    window = max(1, round(MOTION_WINDOW_S * frame_rate))  # frames
+    last = np.r_[np.flatnonzero(vehicle[1:] != vehicle[:-1]), n - 1]  # of each track
+    track = np.r_[0, np.cumsum(vehicle[1:] != vehicle[:-1])]  # (N,) track index
+    index = np.arange(n)
+    end = np.minimum(index + window, last[track])  # (N,)
+    # Differences of one running integral: within a track they only sum that track's steps.
+    covered = np.r_[0.0, np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)]  # (N,) m
+    integral = covered[end] - covered
+    advance = position[end] - position
+    bad = np.abs(advance - integral) > MOTION_TOLERANCE + MOTION_TOLERANCE_REL * np.abs(integral)
+    if not bad.any():
+        return None
+    k = int(np.argmax(bad))
+    return Motion(k, int(end[k]), float(advance[k]), float(integral[k]))
 
 
 @dataclass

@@ -10,7 +10,20 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tailq.data.formats.base import Format, Tracks, register
+from tailq.data.formats.base import (
+    ACCEL_MAX,
+    LATERAL_SPEED_MAX,
+    LEADER_SPEED_TOLERANCE,
+    LENGTH_MAX,
+    LENGTH_MIN,
+    REVERSE_TOLERANCE,
+    SPEED_MAX,
+    Format,
+    Tracks,
+    motion_mismatch,
+    register,
+    row_of,
+)
 from tailq.data.formats.csvio import ID_MAX, Bound, CsvSchema, CsvTable, parse_csv, shown
 from tailq.data.formats.highd_lanes import check_lanes, lanes_left_right
 from tailq.data.formats.truth import read_truth
@@ -209,10 +222,11 @@ def _markings(value: str, path: Path, column: str) -> np.ndarray:
     return marks
 
 
-def _check_tracks(t: CsvTable, m: CsvTable) -> np.ndarray:
+def _check_tracks(t: CsvTable, m: CsvTable) -> tuple[np.ndarray, np.ndarray]:
     """Structural consistency: meta vs tracks, contiguous frames, preceding vehicles present.
 
-    Returns the tracksMeta row (0-based) of every tracks row. Ids and frames are integers in
+    Returns the tracksMeta row (0-based) of every tracks row, and the tracks rows' order by
+    vehicle and frame. Ids and frames are integers in
     ``[0, ID_MAX]`` here (checked while parsing), so int64 holds them exactly.
     """
     tracks, meta = t.frame, m.frame
@@ -286,7 +300,81 @@ def _check_tracks(t: CsvTable, m: CsvTable) -> np.ndarray:
 
     per_row = np.empty(len(row_ids), dtype=np.int64)
     per_row[order] = np.repeat(meta_row, counts)
-    return per_row
+    return per_row, order
+
+
+def _travel(direction: int) -> str:
+    return f"drivingDirection {direction} drives toward {'-x' if direction == 1 else '+x'}"
+
+
+def _check_physics(t: CsvTable, m: CsvTable, meta_row: np.ndarray, order: np.ndarray,
+                   rec: CsvTable, frame_rate: float) -> None:
+    """Physical plausibility (limits in :mod:`tailq.data.formats.base`): speeds along the
+    driving direction, lateral speeds, longitudinal accelerations and lengths in range, each
+    leader's speed as its own row has it, and positions that advance as the speeds integrate."""
+    f, tpath = t.frame, str(t.path)
+    ids = f["id"].to_numpy().astype(np.int64)
+    direction = m.frame["drivingDirection"].to_numpy().astype(np.int64)[meta_row]
+    sign = np.where(direction == 1, -1.0, 1.0)  # (N,) raw x to along travel
+    leading = f["precedingId"].to_numpy() != 0
+    # Magnitudes first: a swapped pair of columns then names the one holding absurd values.
+    for col, limit, unit in (("yVelocity", LATERAL_SPEED_MAX, "m/s"),
+                             ("xAcceleration", ACCEL_MAX, "m/s²")):
+        values = f[col].to_numpy()
+        bad = np.abs(values) > limit
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(f"{col} {values[k]:g} {unit} of vehicle {ids[k]} is beyond the"
+                             f" physical limit ±{limit:g} {unit}", file=tpath, column=col,
+                             row=t.row(k))
+    for col, rows, whose in (("xVelocity", True, "vehicle"),
+                             ("precedingXVelocity", leading, "leader of vehicle")):
+        along = sign * f[col].to_numpy()
+        bad = rows & ((along < -REVERSE_TOLERANCE) | (along > SPEED_MAX))
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(
+                f"{col} {f[col].iat[k]:g} m/s is {along[k]:g} m/s along the travel of the {whose}"
+                f" {ids[k]} ({_travel(direction[k])}); speeds along travel lie in"
+                f" [{-REVERSE_TOLERANCE:g}, {SPEED_MAX:g}] m/s", file=tpath, column=col,
+                row=t.row(k))
+    for table, owner in ((t, ids), (m, m.frame["id"].to_numpy().astype(np.int64))):
+        length, width = (table.frame[c].to_numpy() for c in ("width", "height"))
+        bad = (length < LENGTH_MIN) | (length > LENGTH_MAX) | (length <= width)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(f"width (the length along x) {length[k]:g} m of vehicle {owner[k]}"
+                             f" is not a road vehicle's: in [{LENGTH_MIN:g}, {LENGTH_MAX:g}] m and"
+                             f" above its height (the width) {width[k]:g} m",
+                             file=str(table.path), column="width", row=table.row(k))
+
+    frames = f["frame"].to_numpy().astype(np.int64)
+    xv = f["xVelocity"].to_numpy()
+    has = np.flatnonzero(leading)
+    if has.size:  # the leader is present in that frame (checked before)
+        leader = f["precedingId"].to_numpy()[has].astype(np.int64)
+        at = order[row_of(ids[order], frames[order], leader, frames[has])]  # (H,) its row
+        quoted = f["precedingXVelocity"].to_numpy()[has]
+        bad = np.abs(quoted - xv[at]) > LEADER_SPEED_TOLERANCE
+        if bad.any():
+            j = int(np.argmax(bad))
+            raise InputError(
+                f"precedingXVelocity {quoted[j]:g} m/s, but the leader, vehicle {leader[j]}, has"
+                f" xVelocity {xv[at[j]]:g} m/s in frame {frames[has[j]]} (row"
+                f" {t.row(int(at[j]))}); they may differ by {LEADER_SPEED_TOLERANCE:g} m/s",
+                file=tpath, column="precedingXVelocity", row=t.row(int(has[j])))
+    sorted_ids = ids[order]
+    for pos, speed in (("x", "xVelocity"), ("y", "yVelocity")):
+        off = motion_mismatch(sorted_ids, f[pos].to_numpy()[order], f[speed].to_numpy()[order],
+                              frame_rate)
+        if off is not None:
+            k, end = int(order[off.row]), int(order[off.end])
+            raise InputError(
+                f"{pos} of vehicle {ids[k]} advances {off.advance:.2f} m from frame {frames[k]} to"
+                f" {frames[end]} (rows {t.row(k)}..{t.row(end)} at {frame_rate:g} Hz, the"
+                f" frameRate of {rec.path.name}), but its {speed} integrates to"
+                f" {off.integral:.2f} m over them: position and speed disagree", file=tpath,
+                column=pos, row=t.row(k))
 
 
 def read_recording(root: str | Path, rec_id: int) -> Recording:
@@ -306,10 +394,12 @@ def read_recording(root: str | Path, rec_id: int) -> Recording:
     lower = _markings(rec_meta["lowerLaneMarkings"], rec.path, "lowerLaneMarkings")
     meta = parse_csv(paths["tracksMeta"], _SCHEMAS["tracksMeta"])
     tracks = parse_csv(paths["tracks"], _SCHEMAS["tracks"])
-    meta_row = _check_tracks(tracks, meta)
+    meta_row, order = _check_tracks(tracks, meta)
     check_lanes(tracks, meta, meta_row, rec.path, len(upper) - 1, len(lower) - 1)
+    _check_physics(tracks, meta, meta_row, order, rec, frame_rate)
     frame = tracks.frame
-    del tracks, meta_row  # and the file's bytes, kept for messages only, before the copies below
+    # and the file's bytes, kept for messages only, before the copies below
+    del tracks, meta_row, order
     int_cols = ["frame", "id", "precedingId", "followingId", "laneId"]
     frame = frame.astype({c: np.int64 for c in int_cols})
     frame = frame.sort_values(["id", "frame"], kind="stable").reset_index(drop=True)

@@ -10,17 +10,31 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tailq.data.formats.base import Format, Tracks, register, row_of
+from tailq.data.formats.base import (
+    ACCEL_MAX,
+    LENGTH_MAX,
+    LENGTH_MIN,
+    SPEED_MAX,
+    Format,
+    Tracks,
+    register,
+    row_of,
+)
 from tailq.data.formats.csvio import ID_MAX, Bound, CsvSchema, CsvTable, parse_csv, read_bytes
 from tailq.data.formats.truth import read_truth
 from tailq.data.options import FilesConfig
 from tailq.errors import InputError
-from tailq.validate import at_least, positive, rule
+from tailq.validate import at_least, one_of, positive, rule
 
-__all__ = ["FT", "COLUMNS", "CLASSES", "NgsimDataConfig", "Ngsim", "read_trajectories",
-           "smooth"]
+__all__ = ["FT", "UNITS", "MEDIAN_LENGTH", "COLUMNS", "CLASSES", "NgsimDataConfig", "Ngsim",
+           "read_trajectories", "smooth"]
 
 FT = 0.3048  # m per US survey foot as NGSIM uses it (the international foot; they differ < 2 ppm)
+UNITS = {"feet": (FT, "ft"), "metres": (1.0, "m")}  # data.units: (m per unit, symbol)
+# m, the interval the median vehicle length of a file must lie in for its declared unit: cars
+# are 4-5 m and dominate real traffic, so feet read as metres (~15 m) and metres read as feet
+# (~1.4 m) both fall outside. A file of trucks only would too (docs/data.md).
+MEDIAN_LENGTH = (3.0, 8.0)
 COLUMNS = (
     "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
     "Global_Y", "v_length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
@@ -32,27 +46,34 @@ _OPTIONAL = ("Direction",)  # of the data.transportation.gov CSV; the original .
 # the generator's NN_trajectories.csv; other files beside them (log.txt, a README) are not data.
 _FILE = re.compile(r"^(?:(\d+)_)?.*trajector.*\.(?:csv|txt)$", re.IGNORECASE)
 
-# ft: a stopped vehicle's position jitters, but no track may run backwards by more than this
-_BACKWARDS_FT = 3.0
+# m: a stopped vehicle's position jitters, but no track may run backwards by more than this
+_BACKWARDS_M = 3.0 * FT
 _ID, _REF = Bound(1, ID_MAX), Bound(0, ID_MAX)
-_FEET = Bound(-1e7, 1e7, "ft")  # only keeps absurd magnitudes out
-_SCHEMA = CsvSchema(
-    columns=COLUMNS + _OPTIONAL,
-    bounds={
-        "Vehicle_ID": _ID, "Frame_ID": Bound(0, ID_MAX), "Total_Frames": _ID,
-        "Global_Time": Bound(0, 1e14, "ms"), "Local_X": _FEET, "Local_Y": _FEET,
-        "Global_X": Bound(-1e9, 1e9, "ft"), "Global_Y": Bound(-1e9, 1e9, "ft"),
-        "v_length": Bound(0, 165, "ft", low_open=True),
-        "v_Width": Bound(0, 50, "ft", low_open=True),
-        "v_Class": Bound(1, 3), "v_Vel": Bound(0, 330, "ft/s"), "v_Acc": Bound(-165, 165, "ft/s²"),
-        "Lane_ID": Bound(1, 99), "Preceding": _REF, "Following": _REF,
-        "Space_Headway": Bound(0, 1e6, "ft"), "Time_Headway": Bound(0, 1e6, "s"),
-        "Direction": Bound(1, 4),
-    },
-    integer=frozenset({"Vehicle_ID", "Frame_ID", "Total_Frames", "v_Class", "Lane_ID",
-                       "Preceding", "Following", "Direction"}),
-    optional=frozenset(_OPTIONAL),
-)
+
+
+def _schema(unit: str) -> CsvSchema:
+    """The file's columns, with bounds that only keep absurd magnitudes out (the physical limits
+    apply after conversion) in the file's length ``unit``."""
+    return CsvSchema(
+        columns=COLUMNS + _OPTIONAL,
+        bounds={
+            "Vehicle_ID": _ID, "Frame_ID": Bound(0, ID_MAX), "Total_Frames": _ID,
+            "Global_Time": Bound(0, 1e14, "ms"), "Local_X": Bound(-1e7, 1e7, unit),
+            "Local_Y": Bound(-1e7, 1e7, unit), "Global_X": Bound(-1e9, 1e9, unit),
+            "Global_Y": Bound(-1e9, 1e9, unit), "v_length": Bound(0, 165, unit, low_open=True),
+            "v_Width": Bound(0, 50, unit, low_open=True), "v_Class": Bound(1, 3),
+            "v_Vel": Bound(0, 330, f"{unit}/s"), "v_Acc": Bound(-165, 165, f"{unit}/s²"),
+            "Lane_ID": Bound(1, 99), "Preceding": _REF, "Following": _REF,
+            "Space_Headway": Bound(0, 1e6, unit), "Time_Headway": Bound(0, 1e6, "s"),
+            "Direction": Bound(1, 4),
+        },
+        integer=frozenset({"Vehicle_ID", "Frame_ID", "Total_Frames", "v_Class", "Lane_ID",
+                           "Preceding", "Following", "Direction"}),
+        optional=frozenset(_OPTIONAL),
+    )
+
+
+_SCHEMAS = {units: _schema(symbol) for units, (_, symbol) in UNITS.items()}
 
 
 @dataclass
@@ -67,6 +88,8 @@ class NgsimDataConfig(FilesConfig):
         default=None, metadata=rule(at_least(1)))
     smoothing_s: float = field(  # s, sEMA width for speeds/accelerations; 0 = NGSIM's own
         default=0.0, metadata=rule(at_least(0)))
+    units: str = field(  # of lengths, speeds and accelerations: NGSIM publishes feet
+        default="feet", metadata=rule(one_of(*UNITS)))
 
 
 def _trajectory_files(root: Path) -> dict[int, Path]:
@@ -105,7 +128,7 @@ def _fold_header(data: bytes) -> bytes:
     disagree: ``v_Length`` / ``v_length``)."""
     end = data.find(b"\n")
     end = len(data) if end < 0 else end
-    canonical = {c.lower(): c for c in _SCHEMA.columns}
+    canonical = {c.lower(): c for c in COLUMNS + _OPTIONAL}
     names = data[:end].decode("utf-8", errors="replace").rstrip("\r").split(",")
     fixed = [canonical.get(n.strip().strip('"').lower(), n) for n in names]
     return ",".join(fixed).encode() + data[end:]
@@ -115,9 +138,11 @@ def _first(bad: np.ndarray) -> int:
     return int(np.argmax(bad))
 
 
-def _check(table: CsvTable, frame_rate: float) -> tuple[pd.DataFrame, np.ndarray]:
-    """Structural consistency; returns the rows sorted by vehicle and frame, and the row of
-    each one's leader in the same frame (-1 without one), which the checks find anyway."""
+def _check(table: CsvTable, frame_rate: float,
+           scale: float) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
+    """Structural consistency (``scale``: m per length unit of the file); returns the rows
+    sorted by vehicle and frame, their order in the file, and the row of each one's leader in
+    the same frame (-1 without one), which the checks find anyway."""
     f, path = table.frame, str(table.path)
     order = np.lexsort((f["Frame_ID"].to_numpy(), f["Vehicle_ID"].to_numpy()))
     t = f.iloc[order].reset_index(drop=True)
@@ -179,9 +204,9 @@ def _check(table: CsvTable, frame_rate: float) -> tuple[pd.DataFrame, np.ndarray
             raise InputError(f"Preceding {lead[k]} drives in Direction {direction[at[j]]:g},"
                              f" vehicle {ids[k]} in Direction {direction[k]:g}", file=path,
                              column="Preceding", row=table.row(order[k]))
-    travel = t["Local_Y"].to_numpy()
+    travel = t["Local_Y"].to_numpy() * scale  # m
     ends = np.r_[starts[1:], len(ids)] - 1
-    backwards = travel[ends] - travel[starts] < -_BACKWARDS_FT
+    backwards = travel[ends] - travel[starts] < -_BACKWARDS_M
     if backwards.any():
         k = starts[_first(backwards)]
         raise InputError(f"Local_Y of vehicle {ids[k]} decreases along its track; NGSIM's"
@@ -190,7 +215,46 @@ def _check(table: CsvTable, frame_rate: float) -> tuple[pd.DataFrame, np.ndarray
                          column="Local_Y", row=table.row(order[k]))
     lead_row = np.full(len(t), -1)
     lead_row[has] = at
-    return t, lead_row
+    return t, order, lead_row
+
+
+def _check_physics(t: pd.DataFrame, order: np.ndarray, table: CsvTable, units: str) -> None:
+    """The declared ``units`` against the median vehicle length, then the physical limits of
+    :mod:`tailq.data.formats.base` on lengths, speeds and accelerations (``t`` sorted by
+    vehicle and frame, ``order`` its rows' positions in the file)."""
+    path = str(table.path)
+    scale, unit = UNITS[units]
+    raw = t["v_length"].to_numpy()
+    ids = t["Vehicle_ID"].to_numpy().astype(np.int64)
+    first = np.r_[0, np.flatnonzero(ids[1:] != ids[:-1]) + 1]  # (V,) each track's first row
+    median = float(np.median(raw[first]))
+    low, high = MEDIAN_LENGTH
+
+    def plausible(metres: float) -> bool:
+        return low <= metres <= high
+
+    if not plausible(median * scale):
+        other = [u for u, (s, _) in UNITS.items() if u != units and plausible(median * s)]
+        looks = (f"the file looks like {other[0]}: set data.units={other[0]}" if other
+                 else "in no unit tailq knows (data.units: " + ", ".join(UNITS) + ")")
+        outside = (raw[first] * scale < low) | (raw[first] * scale > high)
+        k = int(first[np.argmax(outside)])
+        raise InputError(
+            f"the median vehicle length is {median:g} {unit} = {median * scale:.2f} m with"
+            f" data.units={units}, not that of road traffic ([{low:g}, {high:g}] m);"
+            f" {looks}", file=path, column="v_length", row=table.row(int(order[k])))
+    for col, values, limits, what in (
+            ("v_length", raw * scale, (LENGTH_MIN, LENGTH_MAX), ("m", "a road vehicle's")),
+            ("v_Vel", t["v_Vel"].to_numpy() * scale, (0.0, SPEED_MAX), ("m/s", "a road speed")),
+            ("v_Acc", t["v_Acc"].to_numpy() * scale, (-ACCEL_MAX, ACCEL_MAX),
+             ("m/s²", "a physical acceleration"))):
+        bad = (values < limits[0]) | (values > limits[1])
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(
+                f"{col} {t[col].iat[k]:g} = {values[k]:.2f} {what[0]} of vehicle {ids[k]} is not"
+                f" {what[1]} ([{limits[0]:g}, {limits[1]:g}] {what[0]}; data.units={units})",
+                file=path, column=col, row=table.row(int(order[k])))
 
 
 def smooth(values: np.ndarray, vehicle: np.ndarray, width: float) -> np.ndarray:
@@ -263,9 +327,12 @@ def read_trajectories(path: Path, rec_id: int, options: dict[str, Any],
         return getattr(NgsimDataConfig, key) if value is None else value
 
     frame_rate = float(option("frame_rate"))  # Hz
+    units = str(option("units"))
+    scale = UNITS[units][0]  # m per the file's length unit
     data = _fold_header(_as_csv(read_bytes(path)))
-    table = parse_csv(path, _SCHEMA, data)
-    t, lead_row = _check(table, frame_rate)
+    table = parse_csv(path, _SCHEMAS[units], data)
+    t, order, lead_row = _check(table, frame_rate, scale)
+    _check_physics(t, order, table, units)
     ids = t["Vehicle_ID"].to_numpy().astype(np.int64)
     frames = t["Frame_ID"].to_numpy().astype(np.int64)
     lead = t["Preceding"].to_numpy().astype(np.int64)
@@ -273,10 +340,10 @@ def read_trajectories(path: Path, rec_id: int, options: dict[str, Any],
     direction = (t["Direction"].to_numpy().astype(np.int64) if "Direction" in t
                  else np.ones(len(t), np.int64))
     dt = 1.0 / frame_rate  # s
-    s_front = t["Local_Y"].to_numpy() * FT  # m, front centre along travel
-    y_left = -t["Local_X"].to_numpy() * FT  # m, Local_X grows to the right of travel
+    s_front = t["Local_Y"].to_numpy() * scale  # m, front centre along travel
+    y_left = -t["Local_X"].to_numpy() * scale  # m, Local_X grows to the right of travel
     width = float(option("smoothing_s")) * frame_rate  # frames
-    v, a_lon = t["v_Vel"].to_numpy() * FT, t["v_Acc"].to_numpy() * FT
+    v, a_lon = t["v_Vel"].to_numpy() * scale, t["v_Acc"].to_numpy() * scale
     if width > 0:
         # A track under 3 frames has no second difference: it keeps the file's values.
         long = (pd.Series(ids).groupby(ids).transform("size") >= 3).to_numpy()
@@ -284,11 +351,11 @@ def read_trajectories(path: Path, rec_id: int, options: dict[str, Any],
         v, a_lon = np.where(long, v_s, v), np.where(long, _derivative(v_s, ids, dt), a_lon)
         y_left = smooth(y_left, ids, width)
     a_lat = _second_derivative(y_left, ids, dt)  # NGSIM records no lateral speed or acceleration
-    length = t["v_length"].to_numpy() * FT
+    length = t["v_length"].to_numpy() * scale
     has = lead_row >= 0
     at = np.where(has, lead_row, 0)
     # Space_Headway is front to front: the gap behind the leader's rear is it minus its length.
-    dhw = np.where(has, t["Space_Headway"].to_numpy() * FT - length[at], 0.0)
+    dhw = np.where(has, t["Space_Headway"].to_numpy() * scale - length[at], 0.0)
     main = option("main_lanes")
     if main is None:  # the highest lane of each carriageway
         top = pd.Series(lane).groupby(direction).transform("max").to_numpy()
