@@ -211,6 +211,41 @@ def test_oracle_from_manifest() -> None:
         oracle_from_manifest({"oracle": {"generator": "other", "params": {}}})
 
 
+def _laplace_quantile(loc: np.ndarray, scale: np.ndarray, alphas: np.ndarray) -> np.ndarray:
+    """Closed-form Laplace quantiles (N, L) for ``loc``, ``scale`` broadcasting to (N, L),
+    written apart from the model's inverse CDF."""
+    lower = loc + scale * np.log(2.0 * alphas[None])
+    upper = loc - scale * np.log(2.0 * (1.0 - alphas[None]))
+    return np.where(alphas[None] < 0.5, lower, upper)
+
+
+def test_2d_oracle_conditions_on_the_given_a_lon() -> None:
+    """The lateral quantile of the oracle and of its score is conditional on the true a_lon
+    passed in, not on the oracle's own a_lon quantile at the level (as a stand-in oracle that
+    ignores a_cond would never notice). Hard braking at -6 m/s² widens the lateral law 3x
+    against the free-flow a_lon quantiles, within ±1.5 m/s² here."""
+    from tailq.data.synthetic.model import DEFAULT_PARAMS, Oracle
+    from tailq.evaluation.aggregate import VehicleBlocks
+    from tailq.evaluation.oracle import OracleScore
+
+    p = DEFAULT_PARAMS
+    s = np.array([[30.0, 1.0, 0.0, 30.0, 30.0, 1.0, 0.0],
+                  [50.0, 2.0, -0.1, 25.0, 27.0, 0.0, 2.0]])
+    a = np.array([[-6.0, 0.1], [0.0, -0.2]])  # (N, 2) true a_lon, a_lat, m/s^2
+    loc = p["lat_drift"] * (s[:, 5] - s[:, 6])
+    scale = p["lat_scale0"] + p["lat_scale_v"] * s[:, 3] + p["lat_scale_alon"] * np.abs(a[:, 0])
+    want = _laplace_quantile(loc[:, None], scale[:, None], ALPHAS)  # (N, L)
+    q = Oracle().quantiles(s, ALPHAS, a, "2d")
+    np.testing.assert_allclose(q[:, :, 1], want, rtol=1e-12)
+    score = OracleScore(Oracle(), ALPHAS.tolist())
+    scored = score.add(s, a, np.ones(2, bool), "2d", VehicleBlocks.of(np.arange(2), total=2))
+    np.testing.assert_allclose(scored[:, :, 1], want, rtol=1e-12)
+    # without a_cond: its own a_lon quantile at each level
+    own = p["lat_scale0"] + p["lat_scale_v"] * s[:, 3:4] + p["lat_scale_alon"] * np.abs(q[:, :, 0])
+    free = Oracle().quantiles(s, ALPHAS, None, "2d")[:, :, 1]
+    np.testing.assert_allclose(free, _laplace_quantile(loc[:, None], own, ALPHAS), rtol=1e-12)
+
+
 # SHA-256 of generate(out, recordings=2, duration_s=20, seed=0): the CSVs are those of the
 # generator before its split into a package. A change of any draw, its order or the arithmetic
 # fails here; if it is intended (or numpy changes a sampler), re-pin consciously.
