@@ -9,13 +9,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from conftest import TINY_DATA, last_output, norm_ppf, run_cli
 from test_evaluate import GaussianModel, GaussianOracle, _prepared, _truth, make_prepared
 
 from tailq.config import compose
 from tailq.data.synthetic.model import (
     lat_components,
-    oracle_cdf_lon,
+    lon_components,
     oracle_quantile_lat,
     oracle_quantile_lon,
     sample_lon,
@@ -28,15 +29,52 @@ EXTREME = [float(x) for x in compose("train", ["quantiles=extreme"]).quantiles.l
 STATES = np.array([[30.0, 1.0, 0.0, 30.0, 30.0], [8.0, 0.5, 0.2, 16.0, 12.0]])
 
 
+def _binomial_tails(k: int, n: int, p: float) -> tuple[float, float]:
+    """Exact ``P(X <= k)`` and ``P(X >= k)`` of X ~ Binomial(n, p), summed over the pmf within
+    12 sd of the mean (the mass beyond is below 1e-30)."""
+    sd = math.sqrt(n * p * (1 - p))
+    lo, hi = max(0, int(n * p - 12 * sd) - 1), min(n, int(n * p + 12 * sd) + 2)
+    ks = torch.arange(lo, hi + 1, dtype=torch.float64)
+    log_pmf = (math.lgamma(n + 1) - torch.lgamma(ks + 1) - torch.lgamma(n - ks + 1)
+               + ks * math.log(p) + (n - ks) * math.log1p(-p))
+    pmf = log_pmf.exp()
+    return float(pmf[ks <= k].sum()), float(pmf[ks >= k].sum())
+
+
+MC_DRAWS, MC_CHUNK = 12_000_000, 2_000_000  # 120 draws expected below the 1e-5 quantile
+MC_TAIL = 1e-6  # each side's false-failure probability, per state and level
+
+
 @pytest.mark.parametrize("row", [0, 1])
 def test_oracle_matches_monte_carlo_of_the_sampler_at_extreme_levels(row: int):
-    n = 4_000_000  # 40 draws expected below the 1e-5 quantile
-    draws = sample_lon(np.repeat(STATES[row:row + 1], n, axis=0), np.random.default_rng(row))
     q = oracle_quantile_lon(STATES[row:row + 1], EXTREME)[0]  # (L,) m/s^2
-    for alpha, q_alpha in zip(EXTREME, q, strict=True):
-        below = int((draws <= q_alpha).sum())
-        sd = math.sqrt(n * alpha * (1 - alpha))
-        assert abs(below - n * alpha) <= 5 * sd + 1, (alpha, below)
+    rng, below = np.random.default_rng(row), np.zeros(len(q), np.int64)
+    for _ in range(MC_DRAWS // MC_CHUNK):
+        draws = sample_lon(np.repeat(STATES[row:row + 1], MC_CHUNK, axis=0), rng)
+        below += (draws[:, None] <= q[None, :]).sum(axis=0)
+    for alpha, hits in zip(EXTREME, below.tolist(), strict=True):
+        # exact binomial tails: at 1e-5, 120 expected, 72..176 accepted (the normal bound of
+        # 4e6 draws accepted 8..72 of 40)
+        low_tail, high_tail = _binomial_tails(hits, MC_DRAWS, alpha)
+        assert min(low_tail, high_tail) > MC_TAIL, (alpha, hits, low_tail, high_tail)
+
+
+def _mixture_tail(s: np.ndarray, x: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """``P(A <= x)``, or ``P(A > x)`` where ``upper``, of the longitudinal law written out
+    apart from the oracle's CDF (which its bisection inverts): an asymmetric Laplace core
+    (mass left / (left + right) below its mode) and a logistic braking component of weight p.
+    s (N, 5), x and upper (N, L)."""
+    c = {k: v[:, None] for k, v in lon_components(s).items()}
+    below = c["left"] / (c["left"] + c["right"])
+    z = x - c["mu"]
+    core_cdf = np.where(z < 0, below * np.exp(np.minimum(z, 0) / c["left"]),
+                        1 - (1 - below) * np.exp(-np.maximum(z, 0) / c["right"]))
+    core_sf = np.where(z < 0, 1 - below * np.exp(np.minimum(z, 0) / c["left"]),
+                       (1 - below) * np.exp(-np.maximum(z, 0) / c["right"]))
+    t = (x - c["loc"]) / c["scale"]
+    brake_cdf, brake_sf = 1 / (1 + np.exp(-t)), 1 / (1 + np.exp(t))
+    return np.where(upper, (1 - c["p"]) * core_sf + c["p"] * brake_sf,
+                    (1 - c["p"]) * core_cdf + c["p"] * brake_cdf)
 
 
 def test_oracle_is_exact_in_the_far_tails():
@@ -46,10 +84,12 @@ def test_oracle_is_exact_in_the_far_tails():
                          rng.uniform(5, 40, 500), rng.integers(0, 3, 500),
                          rng.integers(0, 3, 500)]).astype(float)
     alphas = np.array(EXTREME)
-    # the mixture's quantile puts exactly alpha below it, relative to the tail mass
+    # the mixture's quantile puts exactly alpha below it (1 - alpha above), relative to that
+    # tail's mass, by a CDF written apart from the one the bisection inverts
     q = oracle_quantile_lon(s[:, :5], alphas)  # (N, L)
+    upper = np.broadcast_to(alphas > 0.5, q.shape)
     tail = np.minimum(alphas, 1 - alphas)
-    np.testing.assert_allclose((oracle_cdf_lon(s[:, :5], q) - alphas) / tail, 0.0, atol=1e-5)
+    np.testing.assert_allclose(_mixture_tail(s[:, :5], q, upper) / tail, 1.0, atol=1e-5)
     assert np.all(np.diff(q, axis=1) > 0)
     # the lateral law is Laplace: its tails are analytic
     a_lon = rng.normal(0, 1, 500)
