@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev,parallel,slurm]'
+	$(BIN)/pip install --quiet -e '.[dev,parallel,slurm,export]'
 	touch $(STAMP)
 
 demo: install

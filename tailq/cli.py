@@ -35,6 +35,7 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "rollout": Subcommand(
         "tailq.rollout",
         "closed-loop vehicle-following rollouts of trained models in highway-env"),
+    "export": Subcommand("tailq.export", "a run's quantile function as ONNX or TorchScript"),
 }
 EXIT_USER, EXIT_INTERRUPT = 2, 130
 

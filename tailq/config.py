@@ -390,8 +390,24 @@ class RolloutConfig:
     progress: bool = True
 
 
+@dataclass
+class ExportConfig:
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    run: str = MISSING  # a training run directory
+    format: str = field(default="onnx", metadata=rule(one_of("onnx", "torchscript")))
+    variant: str | None = field(  # the run's GPD tail (tail=gpd) instead of the model itself
+        default=None, metadata=rule(one_of(None, "GPD", "conformal")))
+    # levels of the check against the PyTorch model; null = the run's levels
+    levels: list[float] | None = field(default=None, metadata=rule(levels))
+    verify_rows: int = field(default=4096, metadata=rule(at_least(1)))  # first test rows checked
+    # max |exported - torch| / max(1, |torch|) (m/s^2; float32 rounding is ~1e-7 of it)
+    tolerance: float = field(default=1e-5, metadata=rule(positive))
+    tag: str | None = None  # export dir: <paths.root>/export/<stamp>-<tag>-<k>; null = model-format
+
+
 PRIMARY = {"synth": SynthConfig, "prepare": PrepareConfig, "train": TrainConfig,
-           "evaluate": EvaluateConfig, "report": ReportConfig, "rollout": RolloutConfig}
+           "evaluate": EvaluateConfig, "report": ReportConfig, "rollout": RolloutConfig,
+           "export": ExportConfig}
 _registered = False
 
 
