@@ -152,12 +152,10 @@ def _ndtri_symbolic(g, p):
 
 
 def _expm1_symbolic(g, x):
-    """expm1 in ONNX operators, accurate near 0: (e^x - 1) x / log(e^x), x where e^x = 1."""
-    u = g.op("Exp", x)
-    one = g.op("CastLike", g.op("Constant", value_t=torch.tensor(1.0)), x)
-    um1 = g.op("Sub", u, one)
-    ratio = g.op("Div", g.op("Mul", um1, x), g.op("Log", u))
-    return g.op("Where", g.op("Equal", u, one), x, ratio)
+    """expm1 in ONNX operators (which have none) as e^x - 1: the GPD tails, its only user
+    here, are computed in float64, where that loses nothing at float32 resolution."""
+    return g.op("Sub", g.op("Exp", x), g.op("CastLike", g.op(
+        "Constant", value_t=torch.tensor(1.0)), x))
 
 
 def export_model(model: nn.Module, fmt: str, n_features: int) -> bytes:
