@@ -58,6 +58,9 @@ BENCHES = [
      "benchmarks.bench_levels",
      ["--recordings", "1", "--minutes", "2", "--scenarios", "5", "--samples", "4"] if QUICK
      else [], True),
+    ("deploy", "learned drivers in highway-env; the exported model in onnxruntime",
+     "benchmarks.bench_deploy",
+     ["--minutes", "1", "--steps", "30", "--repeats", "1"] if QUICK else [], True),
     ("rollout", "rollout engines: highway-env vs batched", "benchmarks.bench_rollout",
      ["--scenarios", "5", "--repeats", "1", "--platoon-rollouts", "200", "--highway-rollouts", "2"]
      if QUICK else [], False),

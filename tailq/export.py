@@ -26,7 +26,8 @@ from tailq.runs import (
     provenance,
 )
 
-__all__ = ["FORMATS", "FEATURE_DEFINITIONS", "QuantileFunction", "export_model", "run"]
+__all__ = ["FORMATS", "FEATURE_DEFINITIONS", "QuantileFunction", "export_model", "load_exported",
+           "reference_quantiles", "run"]
 
 FORMATS = {"onnx": "quantiles.onnx", "torchscript": "quantiles.pt"}
 OPSET = 17  # ONNX opset: onnxruntime >= 1.12 runs it
@@ -178,8 +179,10 @@ def export_model(model: nn.Module, fmt: str, n_features: int) -> bytes:
     return buffer.getvalue()
 
 
-def _runner(fmt: str, blob: bytes):
-    """A function ``(states, levels) -> quantiles`` (float32 numpy) of the exported file."""
+def load_exported(fmt: str, blob: bytes, threads: int = 0):
+    """A function ``(states, levels) -> quantiles`` (float32 numpy) of an exported file's
+    bytes, in onnxruntime or torch.jit (``threads``: onnxruntime's intra-op threads, 0 = its
+    default)."""
     if fmt == "torchscript":
         loaded = torch.jit.load(io.BytesIO(blob))
 
@@ -196,6 +199,7 @@ def _runner(fmt: str, blob: bytes):
 
     quiet = ort.SessionOptions()
     quiet.log_severity_level = 4  # a failure is reported once, as one line, by the caller
+    quiet.intra_op_num_threads = int(threads)
     session = ort.InferenceSession(blob, quiet, providers=["CPUExecutionProvider"])
     run_quiet = ort.RunOptions()
     run_quiet.log_severity_level = 4
@@ -264,7 +268,7 @@ def run(cfg: DictConfig) -> Path:
     # the levels as the float32 input holds them, for the reference too
     levels = np.float32(list(cfg.levels or summary["levels"])).astype(np.float64).tolist()
     try:
-        got = _runner(fmt, blob)(s.numpy(), np.asarray(levels, dtype=np.float32))
+        got = load_exported(fmt, blob)(s.numpy(), np.asarray(levels, dtype=np.float32))
     except (RuntimeError, ValueError) as err:  # onnxruntime's and torch.jit's failures
         why = str(err).strip().splitlines()[0].split(" Status Message:")[0][:160]
         coupling = f" (its {model.coupling} transformer)" if getattr(

@@ -10,7 +10,7 @@ import pytest
 import torch
 from conftest import last_output, run_cli
 
-from tailq.export import QuantileFunction, _runner, export_model
+from tailq.export import QuantileFunction, export_model, load_exported
 from tailq.models import build_model, load_model, save_model
 from tailq.models.normalizer import Normalizer
 from tailq.models.tails import GPDTail
@@ -66,7 +66,7 @@ def test_exported_quantiles_equal_the_model(method, d, fmt):
     levels = model.fixed_levels or [1e-5, 0.001, 0.3, 0.5, 0.97, 0.99999]
     levels = np.float32(levels).astype(np.float64).tolist()  # as the float32 input holds them
     s = _states(257, model.n_features)  # not the tracing example's shapes
-    got = _runner(fmt, export_model(model, fmt, model.n_features))(s, np.float32(levels))
+    got = load_exported(fmt, export_model(model, fmt, model.n_features))(s, np.float32(levels))
     want = _expected(model, s, levels)
     assert got.shape == (257, len(levels), d)
     assert np.ptp(want, axis=1).min() > 1e-3  # m/s^2: it varies with the level
@@ -76,7 +76,7 @@ def test_exported_quantiles_equal_the_model(method, d, fmt):
 def test_qr_gives_nan_at_levels_it_was_not_trained_for():
     model = _model("QR", 1)
     s = _states(4, 5)
-    got = _runner("onnx", export_model(model, "onnx", 5))(s, np.float32([0.5, 0.6, 0.95]))
+    got = load_exported("onnx", export_model(model, "onnx", 5))(s, np.float32([0.5, 0.6, 0.95]))
     assert np.isnan(got[:, 1]).all() and not np.isnan(got[:, [0, 2]]).any()
 
 
@@ -88,7 +88,7 @@ def test_gpd_tail_is_exported(fmt):
     model = GPDTail(base, params).eval()
     levels = np.float32([1e-5, 0.001, 0.01, 0.5, 0.95, 0.99, 0.99999])
     s = _states(64, 5)
-    got = _runner(fmt, export_model(model, fmt, 5))(s, levels)
+    got = load_exported(fmt, export_model(model, fmt, 5))(s, levels)
     want = model.quantiles(torch.from_numpy(s), levels.astype(np.float64).tolist()).numpy()
     with torch.no_grad():  # the tails reach beyond the base's outer levels
         beyond = model.quantiles(torch.from_numpy(s), [1e-5, 0.99999]).numpy()
@@ -99,7 +99,7 @@ def test_gpd_tail_is_exported(fmt):
 
 def test_levels_are_an_input_not_a_constant():
     model = _model("AQF-nlsq", 1)
-    fn = _runner("onnx", export_model(model, "onnx", 5))
+    fn = load_exported("onnx", export_model(model, "onnx", 5))
     s = _states(3, 5)
     a, b = fn(s, np.float32([0.1])), fn(s, np.float32([0.9]))
     assert (b > a).all()
