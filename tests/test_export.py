@@ -148,3 +148,13 @@ def test_cli_refuses_a_model_onnx_cannot_hold(trained, tmp_path):
     assert len(lines) == 1 and lines[0].startswith(
         "error: ANF-spline (its spline transformer) cannot be exported as onnx")
     assert not list((tmp_path / "out").rglob("quantiles.onnx"))
+
+
+@pytest.mark.parametrize("override, key", [("format=tflite", "format"),
+                                           ("variant=best", "variant"),
+                                           ("tolerance=0", "tolerance")])
+def test_cli_bad_settings_are_one_line(tmp_path, override, key):
+    done = run_cli("export", "run=r", override, f"paths.root={tmp_path}", cwd=tmp_path,
+                   check=False)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and key in lines[0]
