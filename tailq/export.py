@@ -14,6 +14,7 @@ from torch import Tensor, nn
 
 from tailq.data.features import ACTION_UNITS, DHW_MIN, FEATURE_UNITS, V_EGO_MIN
 from tailq.errors import TailqError
+from tailq.highway import _load_run  # the one seam to the run's model, shared with it
 from tailq.models.base import LEVEL_TOL
 from tailq.models.tails import GPDTail, gpd_quantile
 from tailq.runs import (
@@ -226,19 +227,6 @@ def reference_quantiles(model: nn.Module, s: Tensor, levels: list[float]) -> Ten
     return torch.stack(out, 1)
 
 
-def _load_run(run_dir: Path, variant: str | None):
-    """The run's model or its variant (``GPD``, ``conformal``) and summary, through the
-    evaluation's loader: the one seam to the model."""
-    from tailq.evaluation.sources import find_runs, load_methods
-
-    methods = load_methods(find_runs(run_dir)[:1])
-    chosen = [m for m in methods if m.summary.get("variant") == variant]
-    if not chosen:
-        known = [m.summary["variant"] for m in methods if m.summary.get("variant")]
-        raise TailqError(f"variant={variant}: {run_dir} has {['null', *known]}")
-    return chosen[0].model, chosen[0].summary
-
-
 def _exportable(model: nn.Module, name: str) -> None:
     from tailq.models.conformal import Conformal
 
@@ -250,14 +238,11 @@ def _exportable(model: nn.Module, name: str) -> None:
 
 def run(cfg: DictConfig) -> Path:
     """Export ``cfg.run``'s quantile function; returns the new export directory."""
-    from tailq.data.dataset import load_prepared
-
     run_dir, fmt = Path(str(cfg.run)), str(cfg.format)
     variant = None if cfg.variant is None else str(cfg.variant)
-    model, summary = _load_run(run_dir, variant)
+    model, summary, prepared = _load_run(run_dir, variant)
     name = str(summary.get("name") or model.kind.upper())
     _exportable(model, name)
-    prepared = load_prepared(summary["dataset"])
     features, actions = prepared.feature_names, prepared.action_names
     model = model.float()
     blob = export_model(model, fmt, len(features))

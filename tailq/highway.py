@@ -38,8 +38,9 @@ _DRIVER: Driver | None = None
 
 
 def _load_run(run_dir: str | Path, variant: str | None):
-    """The run's model (or its ``variant``: ``GPD``, ``conformal``), summary and dataset
-    manifest, through the loaders evaluate and rollout use: the one seam to the model."""
+    """The run's model (or its ``variant``: ``GPD``, ``conformal``), summary and prepared
+    dataset, through the loaders evaluate and rollout use: the one seam to the model, for
+    this module and ``tailq export``."""
     from tailq.data.dataset import load_prepared
     from tailq.evaluation.sources import find_runs, load_methods
 
@@ -49,8 +50,7 @@ def _load_run(run_dir: str | Path, variant: str | None):
         known = [m.summary["variant"] for m in methods if m.summary.get("variant")]
         raise TailqError(f"{run_dir}: no variant {variant!r}; this run has"
                          f" {['none', *known]}")
-    manifest = load_prepared(chosen[0].summary["dataset"]).manifest
-    return chosen[0].model, chosen[0].summary, manifest
+    return chosen[0].model, chosen[0].summary, load_prepared(chosen[0].summary["dataset"])
 
 
 def configure(
@@ -72,7 +72,8 @@ def configure(
         The :class:`Driver` (its ``policy`` is what each simulation frame calls once).
     """
     global _DRIVER
-    model, summary, manifest = _load_run(run_dir, variant)
+    model, summary, prepared = _load_run(run_dir, variant)
+    manifest = prepared.manifest
     name = str(summary.get("name") or model.kind.upper())
     if isinstance(level, LevelProcess):
         policy, per_slot = ProcessPolicy(model, level, f"{name}-process"), True
