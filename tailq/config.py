@@ -213,12 +213,32 @@ class TailConfig:
 
     name: str = field(default="none", metadata=rule(one_of("none", "gpd")))
     # thresholds, beyond which the GPD takes over: the further out, the closer a tail is to a
-    # GPD (Pickands-Balkema-de Haan), as far as the exceedances allow (docs/models.md)
-    lower: float = field(default=0.001, metadata=rule(between(0, 0.5, open_lo=True, open_hi=True)))
-    upper: float = field(default=0.999, metadata=rule(between(0.5, 1, open_lo=True, open_hi=True)))
+    # GPD (Pickands-Balkema-de Haan), as far as the exceedances allow (docs/models.md); all
+    # three null: 0.001 / 0.999 (inner 0.01) where the validation split has the rows, else
+    # 0.01 / 0.99 (inner 0.05) (tailq.models.tails.tail_levels)
+    lower: float | None = field(default=None, metadata=rule(
+        between(0, 0.5, open_lo=True, open_hi=True)))
+    upper: float | None = field(default=None, metadata=rule(
+        between(0.5, 1, open_lo=True, open_hi=True)))
     # the local spread that scales the GPD: q_inner - q_lower below, q_upper - q_(1-inner) above
-    inner: float = field(default=0.01, metadata=rule(between(0, 0.5, open_lo=True, open_hi=True)))
+    inner: float | None = field(default=None, metadata=rule(
+        between(0, 0.5, open_lo=True, open_hi=True)))
     min_exceedances: int = field(default=30, metadata=rule(at_least(10)))  # per tail and dim
+
+    @staticmethod
+    def cross_check(node: DictConfig) -> list[tuple[str, str]]:
+        if node.name != "gpd":
+            return []
+        given = [k for k in ("lower", "inner", "upper") if node[k] is not None]
+        if given and len(given) < 3:
+            missing = next(k for k in ("lower", "inner", "upper") if k not in given)
+            return [(missing, "must be set with {prefix}lower, {prefix}inner and {prefix}upper,"
+                     " or all three null (chosen from the data)")]
+        if given and not node.inner > max(node.lower, 1 - node.upper):
+            return [("inner", f"must lie inside the thresholds {{prefix}}lower={node.lower:g}"
+                     f" and {{prefix}}upper={node.upper:g} (above {node.lower:g} and"
+                     f" {1 - node.upper:g})")]
+        return []
 
 
 @dataclass

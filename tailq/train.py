@@ -27,9 +27,9 @@ from tailq.models import (
     save_model,
 )
 from tailq.models.base import pinball_loss
-from tailq.models.conformal import check_calibration, fit_calibration
+from tailq.models.conformal import check_bins, check_calibration, fit_calibration
 from tailq.models.registry import model_class
-from tailq.models.tails import fit_tails
+from tailq.models.tails import fit_tails, tail_levels
 from tailq.optim import LevelAdam, make_schedule
 from tailq.progress import progress
 from tailq.runs import (
@@ -44,8 +44,10 @@ from tailq.runs import (
 __all__ = ["batch_rows", "validation_scores", "validation_pinball", "fit", "run"]
 
 VAL_SEED = 12345  # fixed RNG for stochastic validation losses (AQF's Monte Carlo alphas)
-# keys or prefixes a resumed run takes; paths.* only say where new outputs would go
+# keys or prefixes a resumed run takes; paths.* only say where new outputs would go; tail and
+# calibrate.bins/by are fitted after training, onto a copy of the run (docs/models.md)
 RESUME_OVERRIDABLE = ("trainer.", "resume", "device", "progress", "paths.", "hydra.")
+REFIT_KEYS = ("tail", "calibrate.bins", "calibrate.by")
 RESUME_KEYS = ("epoch", "history", "best_val", "bad_epochs", "best_epoch", "best", "model",
                "optim", "scheduler", "order_rng", "torch_rng")  # of last.pt
 
@@ -300,8 +302,9 @@ def _run_root(cfg: DictConfig) -> tuple[Path, str]:
     return Path(cfg.paths.root), "train"
 
 
-def _resume_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
-    """The resumed run's saved config, with this command's ``trainer.*`` overrides on top."""
+def _resume_config(cfg: DictConfig) -> tuple[DictConfig, DictConfig, Path]:
+    """The resumed run's saved config, with this command's ``trainer.*``, ``tail.*`` and
+    ``calibrate.bins``/``by`` overrides on top; and the saved config as it was."""
     run_dir = Path(str(cfg.resume))
     if not (run_dir / "last.pt").is_file() or not (run_dir / "config.yaml").is_file():
         raise TailqError(f"{run_dir}: not a resumable training run (no last.pt/config.yaml)")
@@ -312,28 +315,91 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
                        ("tail", {"name": "none"}), ("calibrate", {"name": "none"})):
         if OmegaConf.select(saved, key) is None:
             OmegaConf.update(saved, key, value, force_add=True)
+    before = copy.deepcopy(saved)
     from hydra.core.hydra_config import HydraConfig
 
     if HydraConfig.initialized():
-        changes = [o.lstrip("+~").partition("=") for o in HydraConfig.get().overrides.task]
-        refused = [k for k, _, _ in changes
-                   if not k.startswith(RESUME_OVERRIDABLE) and k not in RESUME_OVERRIDABLE]
+        changes = [o.lstrip("+~").partition("=")[0] for o in HydraConfig.get().overrides.task]
+        refused = [k for k in changes
+                   if not k.startswith(RESUME_OVERRIDABLE) and k not in RESUME_OVERRIDABLE
+                   and k.partition(".")[0] != "tail" and k not in REFIT_KEYS]
         if refused:
             raise TailqError(
                 f"resume={run_dir} continues that run as it was configured; {', '.join(refused)}"
                 " would change its model or data. Start a new run for that; a resumed run"
-                " takes only trainer.*, device, progress and paths.* overrides")
-        for key, _, value in changes:
-            if key.startswith("trainer."):
-                OmegaConf.update(saved, key, OmegaConf.create({"v": value}).v if value else None)
-    return saved, run_dir
+                " takes only trainer.*, tail.*, calibrate.bins/by, device, progress and paths.*"
+                " overrides")
+        # a group choice (tail=gpd) first, then single keys; values as this command composed them
+        for key in sorted(changes, key=lambda k: "." in k):
+            if key.startswith(("trainer.", "tail")) or key in REFIT_KEYS:
+                OmegaConf.update(saved, key, copy.deepcopy(OmegaConf.select(cfg, key)),
+                                 force_add=True)
+    return saved, before, run_dir
+
+
+def _check_resume(saved: DictConfig, cfg: DictConfig, n_train: int, run_dir: Path) -> None:
+    """Refuse trainer changes a resumed run cannot follow: another seed (it drew the calibration
+    vehicles and the data order) or schedule, or a one-cycle schedule of other steps."""
+    def refuse(key: str, why: str) -> None:
+        value = OmegaConf.select(cfg, key)
+        raise TailqError(f"{key}={'null' if value is None else value}: resume={run_dir} was"
+                         f" trained with {key}={OmegaConf.select(saved, key)}; {why}. Start a"
+                         " new run for that")
+
+    if int(cfg.trainer.seed) != int(saved.trainer.seed):
+        refuse("trainer.seed", "the seed drew its calibration vehicles and data order, and a"
+               " resumed run keeps them")
+    if cfg.trainer.schedule != saved.trainer.schedule:
+        refuse("trainer.schedule", "a resumed run continues its learning-rate schedule")
+    if cfg.trainer.schedule == "onecycle":
+        for key in ("trainer.epochs", "trainer.warmup"):
+            if float(OmegaConf.select(cfg, key)) != float(OmegaConf.select(saved, key)):
+                refuse(key, "the one-cycle schedule spans the epochs it was set up for, and"
+                       " would be re-stretched (trainer.schedule=plateau runs can be extended)")
+        if (batch_rows(cfg.trainer.batch_size, n_train)
+                != batch_rows(saved.trainer.batch_size, n_train)):
+            refuse("trainer.batch_size", "the one-cycle schedule's steps follow its batch, and"
+                   " would be re-stretched")
+
+
+def _refit_dir(source: Path, cfg: DictConfig, tag: str) -> Path:
+    """A new run directory for ``source`` with other tail or calibration settings: its
+    checkpoints and history copied, this config; the source run is left as it is."""
+    root, sub = _run_root(cfg)
+    run_dir = new_run_dir(root, sub, tag)
+    for name in ("model.pt", "last.pt", "metrics.csv"):
+        if (source / name).is_file():
+            atomic_write_bytes(run_dir / name, (source / name).read_bytes())
+    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    return run_dir
+
+
+def _resolve_fits(cfg: DictConfig, model: QuantileModel, prepared: Prepared, n_val: int,
+                  n_calibration: int) -> None:
+    """Check, before training, what the tail and calibration fits need of the data, and set
+    tail.lower/inner/upper where they are chosen from it."""
+    if cfg.tail.name == "gpd":
+        chosen = tail_levels(cfg.tail.lower, cfg.tail.inner, cfg.tail.upper,
+                             int(cfg.tail.min_exceedances), n_val, model.fixed_levels)
+        if cfg.tail.lower is None:
+            print(f"note: tail=gpd beyond the {chosen[0]:g} / {chosen[2]:g} quantiles (inner"
+                  f" {chosen[1]:g}): the thresholds that leave the validation split's {n_val:,}"
+                  f" rows at least {2 * int(cfg.tail.min_exceedances)} beyond each", flush=True)
+        for key, value in zip(("lower", "inner", "upper"), chosen, strict=True):
+            OmegaConf.update(cfg, f"tail.{key}", value)
+    if cfg.calibrate.name == "conformal":
+        # equal-count bins can still come out uneven on ties: fit_calibration checks each
+        check_calibration(n_calibration, cfg.quantiles.levels)
+        check_bins(n_calibration, cfg.quantiles.levels, int(cfg.calibrate.bins),
+                   str(cfg.calibrate.by), prepared.feature_names)
 
 
 def run(cfg: DictConfig) -> Path:
     device = resolve_device(cfg.device)  # a resumed run may continue on another device
+    cfg = copy.deepcopy(cfg)  # the tail's thresholds are filled in below
     resume_state = None
     if cfg.resume:
-        cfg, run_dir = _resume_config(cfg)
+        cfg, saved, run_dir = _resume_config(cfg)
         resume_state = read_checkpoint(run_dir / "last.pt", RESUME_KEYS)
     torch.set_num_threads(int(cfg.trainer.threads))
     if cfg.dataset:
@@ -362,18 +428,33 @@ def run(cfg: DictConfig) -> Path:
                                              int(cfg.trainer.seed)))
         calibration = tuple(t[held] for t in train)
         train = tuple(t[~held] for t in train)
-        # Mondrian bins split the rows further: that is checked when they are known
-        check_calibration(len(calibration[0]), cfg.quantiles.levels)
-    train, val = _place([train, _tensors(prepared, "val")], device)
+    val = _tensors(prepared, "val")
     if resume_state is not None:
+        _check_resume(saved, cfg, len(train[0]), run_dir)
+    _resolve_fits(cfg, model, prepared, len(val[0]),
+                  0 if calibration is None else len(calibration[0]))
+    train, val = _place([train, val], device)
+    if resume_state is not None and all(
+            OmegaConf.select(cfg, k) == OmegaConf.select(saved, k) for k in REFIT_KEYS):
+        atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         return _train_into(run_dir, cfg, model, prepared, train, val, calibration, resume_state)
+    if resume_state is not None:  # other fits: onto a copy, so the run is never overwritten
+        source = run_dir
+        finished = (resume_state["epoch"] >= int(cfg.trainer.epochs)
+                    or min(resume_state["bad_epochs"]) >= int(cfg.trainer.patience))
+        run_dir = _refit_dir(source, cfg, f"{name}-{prepared.feature_set}")
+        with discard_on_failure(run_dir, keep=lambda: not finished):
+            logs.attach(run_dir)
+            print(f"note: {run_dir} is {source} with the tail and calibration of this command;"
+                  f" {source} is left as it was", flush=True)
+            return _train_into(run_dir, cfg, model, prepared, train, val, calibration,
+                               resume_state, refit_of=source)
     root, sub = _run_root(cfg)
     run_dir = new_run_dir(root, sub, f"{name}-{prepared.feature_set}")
     # A run that fails before its first checkpoint leaves nothing; after it, the run is
     # resumable and kept.
     with discard_on_failure(run_dir, keep=lambda: (run_dir / "last.pt").is_file()):
         logs.attach(run_dir)  # epochs stream into log.txt as they end
-        cfg = copy.deepcopy(cfg)
         OmegaConf.update(cfg, "dataset", str(prepared.path.resolve()))
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         return _train_into(run_dir, cfg, model, prepared, train, val, calibration, None)
@@ -381,9 +462,9 @@ def run(cfg: DictConfig) -> Path:
 
 def _train_into(run_dir: Path, cfg: DictConfig, model: QuantileModel, prepared: Prepared,
                 train: tuple, val: tuple, calibration: tuple | None,
-                resume_state: dict | None) -> Path:
+                resume_state: dict | None, refit_of: Path | None = None) -> Path:
     """Fit ``model`` in ``run_dir``, then its tails and calibration if configured, and write
-    its summary; Ctrl-C leaves it resumable."""
+    its summary (``refit_of``: the run it copies); Ctrl-C leaves it resumable."""
     levels = [float(x) for x in cfg.quantiles.levels]
     try:
         state = fit(model, train, val, cfg.trainer, run_dir, resume_state,
@@ -412,15 +493,26 @@ def _train_into(run_dir: Path, cfg: DictConfig, model: QuantileModel, prepared: 
         "val_pinball_per_dim": {d: {f"{lv:g}": float(pinball[i, j]) for i, lv in enumerate(levels)}
                                 for j, d in enumerate(prepared.action_names)},
         "val_crossing_rate": crossing,
+        "refit_of": None if refit_of is None else str(refit_of.resolve()),
         "provenance": provenance(),
     }
     # evaluate scores a run with these both as trained and as "<name>+GPD" / "+conformal"
-    summary["tail"] = None if cfg.tail.name == "none" else fit_tails(  # on val: never trained on
-        best, *val, lower=float(cfg.tail.lower), upper=float(cfg.tail.upper),
-        inner=float(cfg.tail.inner), min_exceedances=int(cfg.tail.min_exceedances))
-    summary["calibration"] = None if calibration is None else fit_calibration(
-        best, *calibration, levels, prepared.feature_names, int(cfg.calibrate.bins),
-        str(cfg.calibrate.by))
+    try:
+        summary["tail"] = None if cfg.tail.name == "none" else fit_tails(  # on val: not trained on
+            best, *val, lower=float(cfg.tail.lower), upper=float(cfg.tail.upper),
+            inner=float(cfg.tail.inner), min_exceedances=int(cfg.tail.min_exceedances))
+        summary["calibration"] = None if calibration is None else fit_calibration(
+            best, *calibration, levels, prepared.feature_names, int(cfg.calibrate.bins),
+            str(cfg.calibrate.by))
+    except TailqError as err:
+        raise TailqError(f"{err}. {run_dir} keeps its training: `tailq train resume={run_dir}"
+                         " tail.<key>=... calibrate.bins=...` fits other settings onto a copy"
+                         " of it without retraining") from None
+    for j, sides in enumerate((summary["tail"] or {}).get("dims", [])):
+        print(f"note: tail=gpd, {prepared.action_names[j]}: " + "; ".join(
+            f"{side['rate']:.4g} of the validation rows lie beyond the model's"
+            f" {cfg.tail[key]:g} quantile (nominal {side['nominal']:g})"
+            for key, side in sides.items()) + "; the tails extrapolate from these", flush=True)
     atomic_write_json(run_dir / "summary.json", summary)
     Console().print(f"{summary['name']} on {prepared.feature_set}: best epoch"
                     f" {summary['best_epoch']} of {state['epoch']}, val pinball " + " ".join(

@@ -92,6 +92,12 @@ def test_quantile_error_is_the_mean_distance_to_the_exact_quantile(feature_set: 
 
 
 def test_train_and_evaluate_at_extreme_levels_from_the_cli(tmp_path: Path):
+    import torch
+
+    from tailq.data.dataset import load_prepared
+    from tailq.data.synthetic.model import oracle_from_manifest
+    from tailq.models import load_model
+
     run = last_output(run_cli("train", *TINY_DATA, "model=qr", "quantiles=extreme",
                               "trainer.epochs=1", "progress=false", f"paths.root={tmp_path}",
                               cwd=tmp_path))
@@ -101,6 +107,44 @@ def test_train_and_evaluate_at_extreme_levels_from_the_cli(tmp_path: Path):
     (method,) = json.loads((out / "metrics.json").read_text())["methods"]
     keys = [f"{a:g}" for a in EXTREME]
     assert set(method["quantile_error"]) == set(keys)
-    assert all(method["quantile_error"][k]["value"] > 0 for k in keys)
+    # the mean distance to the exact quantile over the test rows the oracle governs, recomputed
+    prepared = load_prepared(json.loads((run / "summary.json").read_text())["dataset"])
+    test = prepared.frame("test")
+    s, a = (test[c].to_numpy() for c in (prepared.feature_names, prepared.action_names))
+    clean = ~test["override"].to_numpy(bool)
+    q = load_model(run / "model.pt").quantiles(torch.tensor(s, dtype=torch.float32), EXTREME)
+    exact = oracle_from_manifest(prepared.manifest).quantiles(s, np.array(EXTREME), a, "1d")
+    want = np.abs(q.detach().double().numpy() - exact)[clean].mean(axis=(0, 2))  # (L,)
+    for key, w in zip(keys, want, strict=True):
+        assert method["quantile_error"][key]["value"] == pytest.approx(w, rel=1e-4), key
     table = (out / "table.md").read_text()
     assert "quantile error" in table and "| 1e-05 | 0.0001 | 0.001 | 0.999 |" in table
+
+
+def test_evaluate_says_why_a_model_lacks_extreme_levels(tmp_path: Path):
+    run = last_output(run_cli("train", *TINY_DATA, "model=qr", "quantiles=tails",
+                              "trainer.epochs=1", "progress=false", f"paths.root={tmp_path}",
+                              cwd=tmp_path))
+    proc = run_cli("evaluate", f"run={run}", "quantiles=extreme", "bootstrap.n=0",
+                   "figures=false", "progress=false", f"paths.root={tmp_path}", cwd=tmp_path)
+    (method,) = json.loads((last_output(proc) / "metrics.json").read_text())["methods"]
+    assert set(method["quantile_error"]) == {"0.001", "0.999"}
+    (note,) = [x for x in proc.stdout.splitlines() if x.startswith("note: QR:")]
+    assert "not at [1e-05, 0.0001, 0.9999, 0.99999]" in note and "tail=gpd" in note
+    assert method["note"] in note
+
+
+def test_qr_between_and_beyond_its_levels_is_flat_outside_them():
+    import torch
+
+    from tailq.models import Normalizer, build_model
+
+    torch.manual_seed(0)
+    qr = build_model("qr", 5, 1, Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0]),
+                     levels=[0.001, 0.5, 0.999], hidden=8, depth=1)
+    s = torch.randn(50, 5)
+    knots = qr.quantiles(s, [0.001, 0.5, 0.999])[:, :, 0].sort(-1).values  # (N, 3)
+    for u, want in ((1e-5, knots[:, 0]), (0.99999, knots[:, 2]),
+                    (0.2505, (knots[:, 0] + knots[:, 1]) / 2)):  # halfway in alpha
+        got = qr.quantiles_at(s, torch.full((50, 1), u))[:, 0]
+        assert torch.allclose(got, want, atol=1e-5), u

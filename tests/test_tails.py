@@ -79,6 +79,75 @@ def test_gpd_tail_extrapolates_an_exponential_tail_and_joins_the_base():
     assert bool((q.diff(dim=1) > 0).all())
 
 
+class Scaled(Laplace):
+    """A miscalibrated stand-in: the data's Laplace law with its scale times ``factor``."""
+
+    def __init__(self, factor: float) -> None:
+        super().__init__()
+        self.factor = factor
+
+    def quantiles(self, s, alphas, a_cond=None):
+        mu = s[:, :1, None].double()
+        return (mu + self.factor * (super().quantiles(s, alphas).double() - mu)).to(s.dtype)
+
+
+def _laplace_truth(s: torch.Tensor, alphas: list[float]) -> torch.Tensor:
+    """The data's exact quantiles (N, L): mu + b log(2 alpha) below the median, mirrored above."""
+    a = torch.tensor(alphas, dtype=torch.float64)[None]
+    mu, b = s[:, :1].double(), 0.2 + 0.1 * s[:, 1:2].double()
+    return torch.where(a < 0.5, mu + b * torch.log(2 * a), mu - b * torch.log(2 * (1 - a)))
+
+
+def test_gpd_tail_extrapolates_from_the_measured_rate_of_a_miscalibrated_threshold():
+    # 20 % too narrow: the base's "0.999" quantile has 0.5 * 0.002^0.8 = 0.0035 beyond it, and
+    # extrapolating from the nominal 0.001 would be off by b log(3.5) = 1.25 b (0.38 m/s^2)
+    s, a = _laplace_rows(400_000, 0)
+    base = Scaled(0.8)
+    params = fit_tails(base, s, a, lower=0.001, upper=0.999, inner=0.01, min_exceedances=30)
+    for side in params["dims"][0].values():
+        assert side["rate"] == pytest.approx(0.5 * 0.002 ** 0.8, rel=0.06)
+        assert side["nominal"] == pytest.approx(0.001)
+    test, _ = _laplace_rows(2000, 1)
+    levels = [1e-5, 1e-4, 0.9999, 0.99999]
+    err = (GPDTail(base, params).quantiles(test, levels)[:, :, 0]
+           - _laplace_truth(test, levels)).abs().mean(0)
+    assert float(err.max()) < 0.12, err
+
+
+@pytest.mark.parametrize("factor", [0.8, 1.2])  # the threshold too far in, and too far out
+def test_gpd_tail_of_a_miscalibrated_base_is_continuous_and_monotone(factor: float):
+    s, a = _laplace_rows(200_000, 0)
+    base = Scaled(factor)
+    tailed = GPDTail(base, fit_tails(base, s, a, 0.01, 0.99, 0.05, 30))
+    assert abs(np.log(tailed.params["dims"][0]["upper"]["rate"] / 0.01)) > 0.2  # off nominal
+    test, _ = _laplace_rows(500, 1)
+    for edge, step in ((0.01, -1e-7), (0.99, 1e-7)):
+        assert torch.allclose(tailed.quantiles(test, [edge + step]), base.quantiles(test, [edge]),
+                              atol=1e-4)
+    grid = np.concatenate([np.geomspace(1e-6, 0.0099, 60), [0.05, 0.5, 0.95],
+                           1 - np.geomspace(0.0099, 1e-6, 60)])
+    q = tailed.quantiles(test, grid.tolist())[:, :, 0]
+    assert bool((q.diff(dim=1) >= -1e-6).all())
+
+
+class Crossing(Laplace):
+    """A crossing base: its quantiles fall as the level rises."""
+
+    def quantiles(self, s, alphas, a_cond=None):
+        a = 1 - torch.as_tensor(alphas, dtype=torch.float64)
+        return super().quantiles(s, a)
+
+
+def test_a_crossing_base_gets_a_flat_tail_never_a_decreasing_one():
+    s, a = _laplace_rows(50_000, 0)
+    params = fit_tails(Laplace(), s, a, 0.01, 0.99, 0.05, 30)
+    tailed = GPDTail(Crossing(), params)  # its spread q_0.99 - q_0.95 is negative
+    test, _ = _laplace_rows(100, 1)
+    q = tailed.quantiles(test, [1e-5, 1e-3, 0.999, 0.99999])
+    edges = Crossing().quantiles(test, [0.01, 0.01, 0.99, 0.99])
+    assert torch.equal(q, edges)
+
+
 def test_gpd_tail_of_qr_gives_levels_beyond_its_trained_ones_only():
     norm = Normalizer([0.0] * 5, [1.0] * 5, [0.0], [1.0])
     qr = build_model("qr", 5, 1, norm, levels=[0.01, 0.25, 0.5, 0.75, 0.99], hidden=8, depth=1)
@@ -156,6 +225,44 @@ def test_mondrian_calibration_shifts_each_bin_on_its_own():
         assert torch.allclose(cov, torch.tensor([0.05, 0.5, 0.95]), atol=0.025)
     with pytest.raises(ValueError, match="not all among the calibrated"):
         model.quantiles(test_s, [0.25])
+
+
+def test_default_thresholds_follow_the_validation_rows_and_the_trained_levels():
+    from tailq.models.base import PAPER_LEVELS
+    from tailq.models.tails import tail_levels
+
+    # the default data's 31,996 validation rows: about 32 beyond 0.001, 320 beyond 0.01
+    assert tail_levels(None, None, None, 30, 31_996, PAPER_LEVELS) == (0.01, 0.05, 0.99)
+    assert tail_levels(None, None, None, 30, 60_000, PAPER_LEVELS) == (0.001, 0.01, 0.999)
+    assert tail_levels(None, None, None, 30, 60_000, [0.01, 0.05, 0.5, 0.95, 0.99]) == (
+        0.01, 0.05, 0.99)  # QR without the outer levels
+    assert tail_levels(0.001, 0.01, 0.999, 30, 31_996, None) == (0.001, 0.01, 0.999)
+    with pytest.raises(TailqError, match=r"^tail.upper=0.9995: the validation split's 31,996"):
+        tail_levels(0.001, 0.01, 0.9995, 30, 31_996, None)
+
+
+@pytest.mark.parametrize(("overrides", "error"), [
+    (["tail=gpd", "tail.lower=0.001", "tail.inner=0.01", "tail.upper=0.999"],
+     "tail.lower=0.001: the validation split's 6,000 rows hold only about 6 beyond it"),
+    (["tail=gpd", "tail.min_exceedances=40"],  # auto: 60 beyond 0.01, not 2 x 40
+     "tail.min_exceedances=40: the validation split's 6,000 rows hold only about 60 beyond"),
+    (["tail=gpd", "tail.lower=0.05", "tail.inner=0.01", "tail.upper=0.95"],
+     "config: tail.inner=0.01: must lie inside the thresholds tail.lower=0.05"),
+    (["tail=gpd", "tail.lower=0.05"], "config: tail.inner=None: must be set with tail.lower"),
+    (["calibrate=conformal", "quantiles.levels=[0.1,0.5,0.9]", "calibrate.bins=2",
+      "calibrate.by=nope"], "calibrate.by=nope: not a feature (dhw, thw, ttc_inv"),
+    (["calibrate=conformal", "quantiles.levels=[0.1,0.5,0.9]", "calibrate.bins=200"],
+     "calibrate.bins=200: a bin of about 6 of the 1200 calibration rows cannot calibrate level"
+     " 0.1"),
+])
+def test_fits_the_data_cannot_support_are_refused_before_training(overrides, error,
+                                                                  tmp_path: Path):
+    data = make_prepared(tmp_path, vehicles=300, rows=20)  # 6000 validation rows
+    proc = run_cli("train", f"dataset={data}", "model=dgp", *overrides, "progress=false",
+                   f"paths.root={tmp_path}", cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and error in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "train").exists()  # refused before any run directory
 
 
 def test_levels_the_calibration_split_cannot_calibrate_are_refused_before_training(

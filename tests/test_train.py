@@ -135,16 +135,33 @@ def test_a_run_saved_before_the_schedule_keys_resumes_on_its_plateau_schedule(tm
 
 
 @pytest.mark.parametrize("schedule", ["plateau", "onecycle"])
-def test_resume_with_a_lower_lr_scales_the_rates(schedule: str, tmp_path: Path):
-    run_dir = _train(tmp_path, "model=dgp", f"trainer.schedule={schedule}", "trainer.epochs=3")
+def test_resume_with_a_lower_lr_scales_the_rates(schedule: str, tmp_path: Path, monkeypatch):
+    import tailq.train as train
+
+    common = ["model=dgp", f"trainer.schedule={schedule}"]
+    if schedule == "onecycle":  # a cycle keeps its epochs: stopped after 3 of 4, then resumed
+        write_history = train._write_history
+
+        def interrupt_after_epoch_3(run_dir, history):
+            write_history(run_dir, history)
+            if len(history) == 3:
+                raise KeyboardInterrupt
+
+        monkeypatch.setattr(train, "_write_history", interrupt_after_epoch_3)
+        with pytest.raises(TailqError, match="interrupted"):
+            _train(tmp_path, *common, "trainer.epochs=4")
+        (run_dir,) = (tmp_path / "train").iterdir()
+    else:
+        run_dir = _train(tmp_path, *common, "trainer.epochs=3")
     before = torch.load(run_dir / "last.pt", weights_only=True)["optim"]["param_groups"][0]["lr"]
-    if schedule == "onecycle":  # stepped every batch, the cycle ends at 1 % of the rate
-        assert before == pytest.approx(0.01 * 3e-3)
     run_cli("train", f"resume={run_dir}", "trainer.epochs=4", "trainer.lr=1e-4", cwd=tmp_path)
     state = torch.load(run_dir / "last.pt", weights_only=True)
     after = state["optim"]["param_groups"][0]["lr"]
     assert state["epoch"] == 4 and state["lr"] == 1e-4
+    if schedule == "onecycle":  # stepped every batch, the cycle ends at 1 % of the new rate
+        assert after == pytest.approx(0.01 * 1e-4)
     assert after < 0.2 * before  # a tenth of the rate, give or take one epoch of schedule
+    assert "lr: 0.0001" in (run_dir / "config.yaml").read_text()  # the run says what it ran
 
 
 def test_cli_sweep_puts_runs_in_one_dir(tmp_path: Path):
@@ -176,3 +193,46 @@ def test_qr_reports_each_level_best_epoch(tmp_path: Path):
     summary = json.loads((_train(tmp_path) / "summary.json").read_text())
     assert len(summary["best_epoch_per_level"]) == 9
     assert summary["best_epoch"] == max(summary["best_epoch_per_level"])
+
+
+def test_resume_refuses_what_it_cannot_continue(tmp_path: Path):
+    run_dir = _train(tmp_path, "model=dgp", "trainer.schedule=onecycle")
+    before = (run_dir / "last.pt").read_bytes(), (run_dir / "config.yaml").read_bytes()
+    for override, error in (
+            # another seed would redraw the calibration vehicles, partly trained on
+            ("trainer.seed=1", "trainer.seed=1: resume="),
+            ("trainer.schedule=plateau", "trainer.schedule=plateau: resume="),
+            ("trainer.epochs=4", "trainer.epochs=4: resume="),  # would re-stretch the cycle
+            ("trainer.batch_size=64", "trainer.batch_size=64: resume=")):
+        proc = run_cli("train", f"resume={run_dir}", override, "progress=false", cwd=tmp_path,
+                       check=False)
+        assert proc.returncode == 2 and error in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+        assert f"was trained with {override.split('=')[0]}=" in proc.stderr
+    assert ((run_dir / "last.pt").read_bytes(), (run_dir / "config.yaml").read_bytes()) == before
+
+
+def test_a_tail_and_calibration_are_fitted_onto_a_finished_run_without_retraining(
+        tmp_path: Path):
+    from test_evaluate import make_prepared
+
+    data = make_prepared(tmp_path, vehicles=300, rows=20)
+    source = last_output(run_cli("train", f"dataset={data}", "model=dgp", "calibrate=conformal",
+                                 "quantiles.levels=[0.1,0.5,0.9]",
+                                 *FAST, f"paths.root={tmp_path}", cwd=tmp_path))
+    files = {p.name: p.read_bytes() for p in source.iterdir()}
+    proc = run_cli("train", f"resume={source}", "tail=gpd", "tail.min_exceedances=20",
+                   "calibrate.bins=2", "progress=false", cwd=tmp_path)
+    refit = last_output(proc)
+    assert refit != source and refit.parent == source.parent  # a new run; the source as it was
+    assert {p.name: p.read_bytes() for p in source.iterdir()} == files
+    for name in ("model.pt", "last.pt", "metrics.csv"):
+        assert (refit / name).read_bytes() == files[name], name  # not retrained
+    old, new = (json.loads(x) for x in (files["summary.json"],
+                                        (refit / "summary.json").read_bytes()))
+    assert old["tail"] is None and new["tail"]["lower"] == 0.01  # 6000 val rows: auto 0.01
+    assert len(new["calibration"]["edges"]) == 1 and not old["calibration"]["edges"]
+    assert new["refit_of"] == str(source) and new["val_pinball"] == old["val_pinball"]
+    config = (refit / "config.yaml").read_text()
+    assert "name: gpd" in config and "lower: 0.01" in config and "bins: 2" in config
+    assert "note: tail=gpd, a_lon:" in proc.stdout

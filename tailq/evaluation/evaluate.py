@@ -114,4 +114,8 @@ def run(cfg: DictConfig) -> Path:
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     out = new_run_dir(cfg.paths.root, "evaluate", str(cfg.tag))
     with discard_on_failure(out):  # a full disk or Ctrl-C leaves no half-written evaluation
-        return write_outputs(metrics, out, figures=bool(cfg.figures))
+        write_outputs(metrics, out, figures=bool(cfg.figures))
+    for entry in metrics["methods"]:  # why a method lacks some levels (also in metrics.json)
+        if entry.get("note"):
+            print(f"note: {entry['name']}: {entry['note']}", flush=True)
+    return out

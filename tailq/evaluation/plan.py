@@ -129,10 +129,11 @@ class Plan:
             intervals = {k: v for k, v in settings.intervals.items()
                          if trained(v[0]) and trained(v[1])}
             skipped = [x for x in settings.levels if x not in levels]
+            hint = ": train with those levels, or tail=gpd for levels beyond its outer ones"
             note = (f"{getattr(model, 'kind', 'model')} predicts only its trained levels "
                     f"{fixed}{' and those beyond its GPD tails' if predicts else ''}; scored at"
                     " those among the configured levels"
-                    + (f" (not at {skipped})" if skipped else "")
+                    + (f" (not at {skipped}{'' if predicts else hint})" if skipped else "")
                     + "; no CRPS (a dense level grid is needed)")
             grid = 0
         if not levels:

@@ -13,7 +13,7 @@ from torch import Tensor, nn
 from tailq.errors import TailqError
 from tailq.models.base import as_alphas, held_out_quantiles, level_index
 
-__all__ = ["check_calibration", "conformal_shift", "fit_calibration", "Conformal"]
+__all__ = ["check_calibration", "check_bins", "conformal_shift", "fit_calibration", "Conformal"]
 
 
 def check_calibration(n: int, levels: Sequence[float]) -> None:
@@ -24,6 +24,27 @@ def check_calibration(n: int, levels: Sequence[float]) -> None:
     """
     for alpha in levels:
         _rank(n, float(alpha))
+
+
+def check_bins(n: int, levels: Sequence[float], bins: int, by: str,
+               feature_names: Sequence[str]) -> None:
+    """Refuse, before any training, Mondrian bins (``bins`` > 0 of feature ``by``) that
+    ``n`` calibration rows cannot fill: a feature the data lacks, or a bin of about ``n / bins``
+    rows too few for a level.
+
+    Example:
+        >>> check_bins(10_000, [0.01, 0.99], 10, "thw", ["dhw", "thw"])
+    """
+    if bins <= 0:
+        return
+    if by not in feature_names:
+        raise TailqError(f"calibrate.by={by}: not a feature ({', '.join(feature_names)})")
+    for alpha in levels:
+        need = math.ceil(1 / min(float(alpha), 1 - float(alpha)))
+        if n // bins < need:
+            raise TailqError(f"calibrate.bins={bins}: a bin of about {n // bins} of the {n}"
+                             f" calibration rows cannot calibrate level {float(alpha):g} (it"
+                             f" needs {need}); use fewer bins, or raise calibrate.fraction")
 
 
 def _rank(n: int, alpha: float) -> int:

@@ -13,9 +13,16 @@ from torch import Tensor, nn
 from tailq.errors import TailqError
 from tailq.models.base import as_alphas, held_out_quantiles, level_index
 
-__all__ = ["fit_gpd", "gpd_quantile", "fit_tails", "GPDTail"]
+__all__ = ["fit_gpd", "gpd_quantile", "tail_levels", "fit_tails", "GPDTail"]
 
 XI_RANGE = (-0.5, 1.0)  # shapes beyond: no finite variance (xi >= 1) or a poorly posed MLE
+# (threshold, inner) levels tail=gpd chooses from when tail.lower/inner/upper are null, outermost
+# first (the upper side mirrors them)
+AUTO_LEVELS = ((0.001, 0.01), (0.01, 0.05))
+AUTO_MARGIN = 2  # auto: expect this many times tail.min_exceedances beyond each threshold
+# Log-survival distance beyond a threshold (one decade) from which the tail is the
+# peaks-over-threshold quantile exactly; nearer, it is blended in so as to join the base
+JOIN = math.log(10)
 
 
 def fit_gpd(z: np.ndarray) -> tuple[float, float]:
@@ -80,6 +87,54 @@ def gpd_quantile(excess_prob: Tensor, xi: float, beta: Tensor | float) -> Tensor
     return beta * torch.expm1(xi * log_inv) / xi
 
 
+def tail_levels(lower: float | None, inner: float | None, upper: float | None,
+                min_exceedances: int, n_rows: int,
+                fixed: Sequence[float] | None) -> tuple[float, float, float]:
+    """The threshold and inner levels ``(lower, inner, upper)`` of ``tail=gpd`` for ``n_rows``
+    held-out rows and a model with levels ``fixed`` (None: any level), checked before training.
+
+    All three None: the outermost of :data:`AUTO_LEVELS` the model predicts at which the rows
+    are expected to hold ``AUTO_MARGIN`` x ``min_exceedances`` beyond each threshold (so that a
+    calibrated model's count falls short less than once in 10^4 fits). Given values are kept,
+    and refused when even a calibrated model would leave fewer than ``min_exceedances``.
+
+    Example:
+        >>> tail_levels(None, None, None, 30, 31_996, None), tail_levels(None, None, None, 30,
+        ...                                                               60_000, None)
+        ((0.01, 0.05, 0.99), (0.001, 0.01, 0.999))
+    """
+    def predicted(*alphas: float) -> bool:
+        return fixed is None or all(level_index(x, fixed) is not None for x in alphas)
+
+    if lower is None:  # the config's cross-check has made them all null or all set
+        fits = [(lo, inn) for lo, inn in AUTO_LEVELS if predicted(lo, inn, 1 - inn, 1 - lo)]
+        for lo, inn in fits:
+            if n_rows * lo >= AUTO_MARGIN * min_exceedances:
+                return lo, inn, 1 - lo
+        if not fits:
+            raise TailqError(f"tail=gpd: the model's levels {list(fixed or [])} include none of"
+                             " the threshold and inner levels tail.lower/inner/upper can default"
+                             f" to ({AUTO_LEVELS}); set them to trained levels")
+        lo, _ = fits[-1]
+        raise TailqError(
+            f"tail.min_exceedances={min_exceedances}: the validation split's {n_rows:,} rows"
+            f" hold only about {n_rows * lo:.0f} beyond the {lo:g} quantile, the innermost"
+            " default threshold; use more data, or set tail.lower/inner/upper further inside")
+    for key, level in (("tail.lower", lower), ("tail.inner", inner), ("tail.inner", 1 - inner),
+                       ("tail.upper", upper)):
+        if not predicted(level):
+            raise TailqError(f"{key}={level:g}: not among the model's trained levels {fixed};"
+                             " set tail.lower/inner/upper to trained levels")
+    for key, level, share in (("tail.lower", lower, lower), ("tail.upper", upper, 1 - upper)):
+        if n_rows * share < min_exceedances:
+            raise TailqError(
+                f"{key}={level:g}: the validation split's {n_rows:,} rows hold only about"
+                f" {n_rows * share:.0f} beyond it, and the fit needs"
+                f" tail.min_exceedances={min_exceedances}; move it inside, or null"
+                " tail.lower/inner/upper to choose them from the data")
+    return float(lower), float(inner), float(upper)
+
+
 @torch.no_grad()
 def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inner: float,
               min_exceedances: int, batch: int = 65_536) -> dict:
@@ -89,7 +144,9 @@ def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inne
     ``lower`` quantile, divided by the state's local spread ``q_inner(s) - q_lower(s)``, so that
     the GPD scale is ``beta * spread(s)``; the upper tail mirrors it above ``upper`` with the
     spread ``q_upper(s) - q_{1 - inner}(s)``. Dim j > 0 is conditional on the true actions
-    before it, as in training.
+    before it, as in training. Each side also records ``rate``, the share of the rows beyond
+    the model's threshold quantile (the exceedance probability the tail extrapolates from),
+    next to its ``nominal`` share ``lower`` (``1 - upper``).
 
     Returns:
         The tail parameters as :class:`GPDTail` takes them (JSON-ready).
@@ -97,12 +154,8 @@ def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inne
     if not 0 < lower < inner < 0.5 and 0.5 < 1 - inner < upper < 1:
         raise TailqError(f"tail=gpd needs 0 < tail.lower < tail.inner < 0.5 and 1 - tail.inner <"
                          f" tail.upper < 1, got {lower:g}, {inner:g}, {upper:g}")
+    tail_levels(lower, inner, upper, 0, len(s), model.fixed_levels)  # the levels it predicts
     anchors = [lower, inner, 1 - inner, upper]
-    fixed = model.fixed_levels
-    for level in anchors:
-        if fixed is not None and level_index(level, fixed) is None:
-            raise TailqError(f"tail=gpd: level {level:g} is not among the model's trained levels"
-                             f" {fixed}; set tail.lower/inner/upper to trained levels")
     q = held_out_quantiles(model, s, a, anchors, batch)  # (N, 4, D)
     a = a.double().cpu()
     dims = []
@@ -110,31 +163,59 @@ def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inne
         sides = {}
         for side, over, spread in (("lower", q[:, 0, j] - a[:, j], q[:, 1, j] - q[:, 0, j]),
                                    ("upper", a[:, j] - q[:, 3, j], q[:, 3, j] - q[:, 2, j])):
-            keep = (over > 0) & (spread > 0)
+            keep = (over > 0) & (spread > 0)  # a crossing base's rows have no scale to fit
             n = int(keep.sum())
+            level = lower if side == "lower" else upper
             if n < min_exceedances:
                 raise TailqError(
-                    f"tail=gpd: only {n} held-out rows lie beyond the model's"
-                    f" {lower if side == 'lower' else upper:g} quantile of action dim {j};"
-                    f" the fit needs tail.min_exceedances={min_exceedances} (more data, or"
-                    " thresholds further inside)")
+                    f"tail=gpd: only {n} held-out rows lie beyond the model's {level:g} quantile"
+                    f" of action dim {j}; the fit needs tail.min_exceedances={min_exceedances}"
+                    " (more data, or thresholds further inside)")
             xi, beta = fit_gpd((over[keep] / spread[keep]).numpy())
             sides[side] = {"xi": xi, "beta": beta, "exceedances": n,
-                           "rate": n / len(a)}  # the model's held-out exceedance rate
+                           "rate": float((over > 0).double().mean()),
+                           "nominal": lower if side == "lower" else 1 - upper}
         dims.append(sides)
     return {"kind": "gpd", "lower": lower, "inner": inner, "upper": upper, "dims": dims}
+
+
+def _excess_prob(beyond: float, nominal: float, rate: float) -> float:
+    r"""The share :math:`p` of a threshold's exceedances beyond the level whose tail
+    probability is ``beyond`` (:math:`1-\alpha` above, :math:`\alpha` below), for a
+    threshold with tail probability ``nominal`` whose held-out exceedance ``rate`` is
+    :math:`\zeta`.
+
+    In log-survival distance :math:`t = \log(\text{nominal}/\text{beyond}) \ge 0` and
+    :math:`c = \log(\zeta/\text{nominal})`, :math:`\log(1/p) = \max(0,\ t + c \min(1,
+    t/t_0))` with :math:`t_0` = :data:`JOIN`: from :math:`t_0` on the peaks-over-threshold
+    :math:`p = \text{beyond}/\zeta` (Coles 2001, eq. 4.13), clamped to 1 (the threshold) where
+    the threshold lies further out than claimed; before it, 1 at the threshold (continuous) and
+    non-increasing in ``beyond`` (monotone quantiles) for either sign of :math:`c`.
+
+    Example:
+        >>> round(_excess_prob(1e-4, 1e-3, 1e-3), 9), round(_excess_prob(1e-5, 1e-3, 3.5e-3), 9)
+        (0.1, 0.002857143)
+        >>> _excess_prob(1e-3, 1e-3, 3.5e-3)  # at the threshold
+        1.0
+    """
+    t, c = math.log(nominal / beyond), math.log(rate / nominal)
+    return math.exp(-max(0.0, t + c * min(1.0, t / JOIN)))
 
 
 class GPDTail(nn.Module):
     r"""A fitted model whose quantiles beyond ``lower`` and ``upper`` follow GPD tails.
 
     For :math:`\alpha > \alpha_u`,
-    :math:`\hat q_\alpha(s) = \hat q_{\alpha_u}(s) + \beta\,d(s)\,
-    \big(((1-\alpha_u)/(1-\alpha))^{\xi} - 1\big)/\xi` with the local spread
-    :math:`d(s) = \hat q_{\alpha_u}(s) - \hat q_{1-\alpha_i}(s)`, and mirrored below
-    :math:`\alpha_l` with :math:`d(s) = \hat q_{\alpha_i}(s) - \hat q_{\alpha_l}(s)`; between
-    the thresholds, the base model's quantiles. The tail is continuous at the threshold (the
-    excess is 0 there) and increasing in :math:`\alpha` where the spread is positive.
+    :math:`\hat q_\alpha(s) = \hat q_{\alpha_u}(s) + \beta\,d(s)\,(p^{-\xi} - 1)/\xi`
+    with the local spread :math:`d(s) = \hat q_{\alpha_u}(s) - \hat q_{1-\alpha_i}(s)`, and
+    mirrored below :math:`\alpha_l` with :math:`d(s) = \hat q_{\alpha_i}(s) -
+    \hat q_{\alpha_l}(s)`; between the thresholds, the base model's quantiles. :math:`p` is
+    the share of the threshold's exceedances beyond the level, from the held-out exceedance
+    rate :math:`\zeta` of the base's threshold quantile (:func:`_excess_prob`): exactly
+    :math:`(1-\alpha)/\zeta` from a decade beyond the threshold, so a base whose threshold
+    quantile is off still gets the right far quantiles. The tail is continuous at the
+    threshold (the excess is 0 there) and non-decreasing in :math:`\alpha` (flat where the
+    spread is not positive).
 
     Arguments:
         base: The fitted model (any :class:`~tailq.models.base.QuantileModel`).
@@ -146,13 +227,14 @@ class GPDTail(nn.Module):
         try:
             self.lower, self.inner, self.upper = (float(params[k]) for k in ("lower", "inner",
                                                                               "upper"))
-            sides = [(float(d[k]["xi"]), float(d[k]["beta"])) for d in params["dims"]
-                     for k in ("lower", "upper")]
+            sides = [(float(d[k]["xi"]), float(d[k]["beta"]), float(d[k]["rate"]))
+                     for d in params["dims"] for k in ("lower", "upper")]
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"not GPD tail parameters ({type(err).__name__}: {err})") from None
-        if len(params["dims"]) != base.n_actions or not all(b > 0 for _, b in sides):
+        if len(params["dims"]) != base.n_actions or not all(b > 0 and 0 < r < 1
+                                                            for _, b, r in sides):
             raise ValueError(f"not GPD tail parameters for {base.n_actions} action dims with"
-                             " positive scales")
+                             " positive scales and exceedance rates in (0, 1)")
         self.base, self.params = base, params
         self.kind, self.n_actions = base.kind, base.n_actions
 
@@ -184,13 +266,15 @@ class GPDTail(nn.Module):
                 if alpha > self.upper:
                     side = self.params["dims"][j]["upper"]
                     spread = (q[:, 3] - q[:, 2]).clamp_min(0)
-                    p = torch.tensor((1 - alpha) / (1 - self.upper), dtype=torch.float64)
-                    out[:, k, j] = q[:, 3] + gpd_quantile(p, side["xi"], side["beta"] * spread)
+                    p = _excess_prob(1 - alpha, 1 - self.upper, side["rate"])
+                    out[:, k, j] = q[:, 3] + gpd_quantile(torch.tensor(p, dtype=torch.float64),
+                                                          side["xi"], side["beta"] * spread)
                 else:
                     side = self.params["dims"][j]["lower"]
                     spread = (q[:, 1] - q[:, 0]).clamp_min(0)
-                    p = torch.tensor(alpha / self.lower, dtype=torch.float64)
-                    out[:, k, j] = q[:, 0] - gpd_quantile(p, side["xi"], side["beta"] * spread)
+                    p = _excess_prob(alpha, self.lower, side["rate"])
+                    out[:, k, j] = q[:, 0] - gpd_quantile(torch.tensor(p, dtype=torch.float64),
+                                                          side["xi"], side["beta"] * spread)
                 if chained and j + 1 < d:
                     cond = cond.clone()
                     cond[:, j] = out[:, k, j]
