@@ -236,3 +236,19 @@ def test_a_tail_and_calibration_are_fitted_onto_a_finished_run_without_retrainin
     config = (refit / "config.yaml").read_text()
     assert "name: gpd" in config and "lower: 0.01" in config and "bins: 2" in config
     assert "note: tail=gpd, a_lon:" in proc.stdout
+
+
+def test_a_fit_that_fails_after_training_says_how_to_fit_it_onto_the_run(tmp_path: Path,
+                                                                         monkeypatch):
+    import tailq.train as train
+
+    def too_few(*args, **kwargs):
+        raise TailqError("tail=gpd: only 27 held-out rows lie beyond")
+
+    monkeypatch.setattr(train, "fit_tails", too_few)
+    with pytest.raises(TailqError, match=r"only 27 .*\. (\S+) keeps its training: `tailq train"
+                                         r" resume=\1 tail.<key>=\.\.\."):
+        _train(tmp_path, "model=dgp", "tail=gpd", "tail.lower=0.1", "tail.inner=0.25",
+               "tail.upper=0.9", "tail.min_exceedances=10")  # 133 validation rows
+    (run_dir,) = (tmp_path / "train").iterdir()
+    assert (run_dir / "model.pt").is_file() and not (run_dir / "summary.json").exists()
