@@ -262,7 +262,8 @@ class TrainConfig(PrepareConfig):
     tail: TailConfig = field(default_factory=TailConfig)
     calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
     dataset: str | None = None  # a prepared dataset dir; null = prepare from data/... on demand
-    resume: str | None = None  # a run dir: continue its last checkpoint in place
+    resume: str | None = None  # a run dir: continue its last checkpoint in place (other tail.*,
+    # calibrate.bins/by: in a new run dir that copies it)
     device: str = "cpu"  # auto | cpu | cuda | cuda:N | mps
 
 

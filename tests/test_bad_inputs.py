@@ -641,7 +641,7 @@ def test_temps_of_killed_runs_are_removed_by_the_next_run(tmp_path: Path, built:
         path.write_bytes(b"half")
     other_host = run / ".last.pt.otherhost.999999999.z.tmp"  # maybe alive elsewhere: kept
     other_host.write_bytes(b"theirs")
-    proc = _cli(["train", f"resume={run}", "trainer.epochs=2", "progress=false"], tmp_path)
+    proc = _cli(["train", f"resume={run}", "progress=false"], tmp_path)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     assert not any(p.exists() for p in stale) and other_host.exists()
