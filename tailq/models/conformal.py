@@ -13,8 +13,8 @@ from torch import Tensor, nn
 from tailq.errors import TailqError
 from tailq.models.base import as_alphas, held_out_quantiles, level_index
 
-__all__ = ["check_calibration", "conformal_shift", "one_row_per_unit", "fit_calibration",
-           "Conformal"]
+__all__ = ["check_calibration", "check_bins", "conformal_shift", "one_row_per_unit",
+           "fit_calibration", "Conformal"]
 
 
 def check_calibration(n: int, levels: Sequence[float], unit: str = "row") -> None:
@@ -28,13 +28,38 @@ def check_calibration(n: int, levels: Sequence[float], unit: str = "row") -> Non
         _rank(n, float(alpha), unit)
 
 
+def check_bins(n: int, levels: Sequence[float], bins: int, by: str,
+               feature_names: Sequence[str], unit: str = "row") -> None:
+    """Refuse, before any training, Mondrian bins (``bins`` > 0 of feature ``by``) that
+    ``n`` calibration units (``unit``: ``row`` or ``vehicle``) cannot fill: a feature the data
+    lacks, or a bin of about ``n / bins`` units too few for a level.
+
+    Example:
+        >>> check_bins(10_000, [0.01, 0.99], 10, "thw", ["dhw", "thw"])
+    """
+    if bins <= 0:
+        return
+    if by not in feature_names:
+        raise TailqError(f"calibrate.by={by}: not a feature ({', '.join(feature_names)})")
+    for alpha in levels:
+        need = _needed(float(alpha))
+        if n // bins < need:
+            raise TailqError(f"calibrate.bins={bins}: a bin of about {n // bins} of the {n}"
+                             f" calibration {unit}s cannot calibrate level {float(alpha):g} (it"
+                             f" needs {need}); use fewer bins, or raise calibrate.fraction")
+
+
+def _needed(alpha: float) -> int:
+    """The fewest scores whose finite-sample rank at ``alpha`` lies within them."""
+    return math.ceil(round(1 / min(alpha, 1 - alpha), 9)) - 1
+
+
 def _rank(n: int, alpha: float, unit: str = "row") -> int:
     rank = round((n + 1) * alpha, 9)  # no ceil of 90.00000000000001
     k = math.ceil(rank) if alpha >= 0.5 else math.floor(rank)
     if not 1 <= k <= n:
         raise TailqError(f"calibrate=conformal: {n} calibration {unit}s cannot calibrate level"
-                         f" {alpha:g} (it needs at least"
-                         f" {math.ceil(round(1 / min(alpha, 1 - alpha), 9)) - 1});"
+                         f" {alpha:g} (it needs at least {_needed(alpha)});"
                          " raise calibrate.fraction or drop the level"
                          + (" (calibrate.unit=row calibrates rows, without the guarantee on"
                             " rows clustered by vehicle)" if unit == "vehicle" else ""))
