@@ -9,6 +9,11 @@ from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from tailq.plugins import load_plugins
+
+load_plugins()  # first: plug-ins register into the registries that the schemas below read
+
+from tailq.api import VARIANTS
 from tailq.data.formats import FORMATS
 from tailq.data.options import SyntheticDataConfig, generated_format
 from tailq.data.synthetic.model import DEFAULT_PARAMS
@@ -359,6 +364,9 @@ class RolloutSection:
     leader: str = field(default="log", metadata=rule(one_of(*LEADERS)))
     events: list[LeaderEventConfig] = field(default_factory=list)
     bootstrap: int = field(default=500, metadata=rule(at_least(0)))  # CI resamples of scenarios
+    # null: the run's model as trained; gpd | conformal: with its fitted GPD tails or
+    # conformal calibration (tail=gpd, calibrate=conformal at training; tailq.load)
+    variant: str | None = field(default=None, metadata=rule(one_of(None, *VARIANTS)))
 
     @staticmethod
     def cross_check(node: DictConfig) -> list[tuple[str, str]]:
@@ -419,6 +427,11 @@ def register() -> None:
         cs.store(group="schema/model", name=kind, node=_model_schema(kind, cls))
     for name, transformer in TRANSFORMERS.items():
         cs.store(group="schema/coupling", name=name, node=_coupling_schema(transformer))
+    # A plug-in's option needs no YAML file: without one, its schema is the option.
+    for group, options in (("data", FORMATS), ("model", MODELS), ("coupling", TRANSFORMERS)):
+        for name in options:
+            if not (CONF_DIR / group / f"{name}.yaml").is_file():
+                cs.store(group=group, name=name, node=cs.load(f"schema/{group}/{name}.yaml").node)
     _registered = True
 
 

@@ -97,43 +97,16 @@ def unique_names(names: Sequence[str], runs: Sequence[str | Path | None],
             for name, run, group in zip(names, runs, groups, strict=True)]
 
 
-def _variants(method: Method) -> list[Method]:
-    """The run's model as trained, then with its fitted GPD tail and its conformal
-    calibration (``tail=gpd``, ``calibrate=conformal``), each ranked right after it."""
-    from tailq.data.features import FEATURE_SETS
-    from tailq.models.conformal import Conformal
-    from tailq.models.tails import GPDTail
-
-    feature_names = FEATURE_SETS.get(str(method.summary.get("feature_set")), ())
-    out = [method]
-    rank = method.summary.get("table_rank", getattr(method.model, "table_rank", None))
-    for k, (key, suffix, wrap) in enumerate((
-            ("tail", "GPD", lambda p: GPDTail(method.model, p)),
-            ("calibration", "conformal", lambda p: Conformal(method.model, p, feature_names)))):
-        params = method.summary.get(key)
-        if params:
-            summary = {**method.summary, "name": f"{method.name}+{suffix}", "variant": suffix,
-                       "table_rank": None if rank is None else [*rank, k + 1]}
-            try:
-                model = wrap(params).eval()
-            except ValueError as err:
-                raise TailqError(f"{method.run / 'summary.json'}: \"{key}\" is {err}; train"
-                                 " the run again") from None
-            out.append(Method(summary["name"], model, method.run, summary))
-    return out
-
-
 def load_methods(runs: Sequence[Path], device: str = "cpu") -> list[Method]:
-    """Load each run's best model (and its tail and calibration variants, if fitted); display
-    names are made unique with the run's directory."""
-    from tailq.models import load_model
+    """Load each run's best model, then its tail and calibration variants (if fitted), with
+    :func:`tailq.load`; display names are made unique with the run's directory."""
+    from tailq.api import load
 
     methods = []
-    for run in runs:
-        summary = read_summary(run)
-        model = load_model(run / "model.pt", map_location=device).eval()
-        name = str(summary.get("name") or summary.get("model") or run.name)
-        methods += _variants(Method(name=name, model=model, run=run, summary=summary))
+    for path in runs:
+        run = load(path, device=device)
+        methods += [Method(r.name, r.model, r.path, r.summary)
+                    for r in (run, *(run.with_variant(v) for v in run.variants))]
     for m, name in zip(methods, unique_names(
             [m.name for m in methods], [m.run for m in methods],
             [m.summary.get("feature_set") for m in methods]), strict=True):

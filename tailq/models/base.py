@@ -161,6 +161,17 @@ class QuantileModel(nn.Module):
         """
         raise NotImplementedError
 
+    def cdf(self, s: Tensor, a: Tensor) -> Tensor:
+        """The model's level of each observed action (a PIT value), shape :math:`(N, D)`: dim
+        :math:`j` is the conditional CDF :math:`F_j(a_j | s, a_{<j})`, the inverse of
+        :meth:`quantiles_at` given the observed earlier dims.
+
+        Arguments:
+            s: The states, with shape :math:`(N, F)`.
+            a: The actions (m/s²), with shape :math:`(N, D)`.
+        """
+        raise NotImplementedError
+
     @property
     def fixed_levels(self) -> list[float] | None:
         """The only levels the model can predict (sorted), or None when it predicts any level."""

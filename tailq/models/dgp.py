@@ -80,6 +80,11 @@ class DGP(QuantileModel):
         mu, log_sigma = self.gaussian(s)
         return self.norm.physical_actions(mu + log_sigma.exp() * torch.special.ndtri(u))
 
+    def cdf(self, s: Tensor, a: Tensor) -> Tensor:
+        self._check(s, a)
+        mu, log_sigma = self.gaussian(s)
+        return torch.special.ndtr((self.norm.actions(a) - mu) * torch.exp(-log_sigma))
+
     def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
         mu, log_sigma = self.gaussian(s)
         eps = torch.randn(s.shape[0], n, self.n_actions, generator=generator,

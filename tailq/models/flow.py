@@ -195,6 +195,14 @@ class FlowModel(QuantileModel):
         x = self.normalised_quantiles(s, u[:, None], self._condition(s, a_cond))  # (N, 1, D)
         return self.norm.physical_actions(x[:, 0])
 
+    def cdf(self, s: Tensor, a: Tensor) -> Tensor:
+        """Exact: :math:`\\Phi(z_j)` with :math:`z = T^{-1}(a)`, the conditioners reading the
+        observed prefix :math:`a_{<j}` as in training."""
+        self._check(s, a)
+        x = self.norm.actions(a)  # (N, D)
+        z, _ = self.flow.inverse(x, self.flow.params(self.norm.features(s), x))
+        return torch.special.ndtr(z)
+
     def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
         self._check(s)
         rows = s.shape[0]

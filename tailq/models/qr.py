@@ -211,6 +211,24 @@ class QR(QuantileModel):
             for j in range(self.n_actions)], -1)  # (N, D)
         return self.norm.physical_actions(q)
 
+    def cdf(self, s: Tensor, a: Tensor) -> Tensor:
+        """The inverse of :meth:`quantiles_at`: the level (N, D) at which the interpolated
+        quantile function reaches ``a``, dim j given ``a[:, :j]``; it is the outer level for an
+        action beyond the outer quantiles (the model knows nothing of the tails past them)."""
+        self._check(s, a)
+        s_n, x = self.norm.features(s), self.norm.actions(a)
+        levels, out = self.levels.to(s.dtype), []
+        for j in range(self.n_actions):
+            q = self._dim_levels(j, s_n, x).sort(-1).values.contiguous()  # (N, L)
+            hi = torch.searchsorted(q, x[:, j : j + 1].contiguous()).clamp(1, len(levels) - 1)
+            q_lo, q_hi = q.gather(1, hi - 1), q.gather(1, hi)  # (N, 1)
+            width = q_hi - q_lo
+            t = torch.where(width > 0, (x[:, j : j + 1] - q_lo) / width.clamp_min(1e-30),
+                            (x[:, j : j + 1] >= q_hi).to(s.dtype)).clamp(0.0, 1.0)
+            lo_level = levels[hi - 1]
+            out.append((lo_level + t * (levels[hi] - lo_level))[:, 0])
+        return torch.stack(out, -1)
+
     def _interpolate(self, q: Tensor, u: Tensor) -> Tensor:
         """Piecewise-linear quantile function through sorted (N, L) knots, at u (N, n)."""
         levels = self.levels

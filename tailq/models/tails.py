@@ -210,3 +210,74 @@ class GPDTail(nn.Module):
         if beyond.any():
             out[:, beyond] = self._tail(s, levels[beyond], a_cond)
         return out
+
+    def _sides(self, j: int, q: Tensor) -> tuple[dict, Tensor, dict, Tensor]:
+        """Dim j's lower and upper tail parameters and spreads (n,) from anchors q (n, 4, D)."""
+        dim = self.params["dims"][j]
+        return (dim["lower"], (q[:, 1, j] - q[:, 0, j]).clamp_min(0),
+                dim["upper"], (q[:, 3, j] - q[:, 2, j]).clamp_min(0))
+
+    @torch.no_grad()
+    def quantiles_at(self, s: Tensor, u: Tensor, a_cond: Tensor | None = None) -> Tensor:
+        """Quantiles (N, D) at per-row levels ``u`` (N, D): the base's inside the thresholds,
+        the GPD tails beyond them, as :meth:`QuantileModel.quantiles_at`."""
+        out = self.base.quantiles_at(s, u.clamp(self.lower, self.upper), a_cond).to(s.dtype)
+        beyond = (u < self.lower) | (u > self.upper)  # (N, D)
+        rows = beyond.any(-1)
+        if rows.any():
+            anchors = [self.lower, self.inner, 1 - self.inner, self.upper]
+            q = self.base.quantiles(s[rows], anchors, a_cond=None if a_cond is None
+                                    else a_cond[rows]).to(s.dtype)  # (n, 4, D)
+            v = u[rows].double()
+            tail = out[rows]
+            for j in range(self.n_actions):
+                lo, lo_spread, hi, hi_spread = self._sides(j, q)
+                up = q[:, 3, j] + gpd_quantile((1 - v[:, j]) / (1 - self.upper), hi["xi"],
+                                               hi["beta"] * hi_spread)
+                down = q[:, 0, j] - gpd_quantile(v[:, j] / self.lower, lo["xi"],
+                                                 lo["beta"] * lo_spread)
+                tail[:, j] = torch.where(v[:, j] > self.upper, up.to(s.dtype),
+                                         torch.where(v[:, j] < self.lower, down.to(s.dtype),
+                                                     tail[:, j]))
+            out[rows] = tail
+        return out
+
+    @torch.no_grad()
+    def cdf(self, s: Tensor, a: Tensor) -> Tensor:
+        """The level (N, D) of each observed action, dim j given ``a[:, :j]``: the GPD's tail
+        probability beyond the thresholds, the base's :meth:`cdf` between them."""
+        anchors = [self.lower, self.inner, 1 - self.inner, self.upper]
+        q = self.base.quantiles(s, anchors, a_cond=a).double()  # (N, 4, D)
+        inside = self.base.cdf(s, a).double().clamp(self.lower, self.upper)  # (N, D)
+        x, out = a.double(), []
+        for j in range(self.n_actions):
+            lo, lo_spread, hi, hi_spread = self._sides(j, q)
+            up = 1 - (1 - self.upper) * _gpd_survival(x[:, j] - q[:, 3, j], hi["xi"],
+                                                      hi["beta"] * hi_spread)
+            down = self.lower * _gpd_survival(q[:, 0, j] - x[:, j], lo["xi"],
+                                              lo["beta"] * lo_spread)
+            out.append(torch.where(x[:, j] > q[:, 3, j], up, torch.where(
+                x[:, j] < q[:, 0, j], down, inside[:, j])))
+        return torch.stack(out, -1).to(s.dtype)
+
+    @torch.no_grad()
+    def sample(self, s: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Draws (N, n, D) by inverse transform through :meth:`quantiles_at`, dim j given the
+        draws of the dims before it."""
+        rows, d = s.shape[0], self.n_actions
+        s_rep = s.repeat_interleave(n, dim=0)  # (N n, F)
+        u = torch.rand(rows * n, d, generator=generator, device=s.device, dtype=s.dtype)
+        x = s.new_zeros(rows * n, d)
+        for j in range(d):  # dim j reads x[:, :j] only
+            x[:, j] = self.quantiles_at(s_rep, u, x)[:, j]
+        return x.reshape(rows, n, d)
+
+
+def _gpd_survival(excess: Tensor, xi: float, beta: Tensor) -> Tensor:
+    r"""The share :math:`(1 + \xi z / \beta)^{-1/\xi}` of a GPD's exceedances beyond ``excess``
+    :math:`z > 0` (:math:`e^{-z/\beta}` at :math:`\xi = 0`; 0 past a finite endpoint), the
+    inverse of :func:`gpd_quantile`."""
+    z = excess.clamp_min(0) / beta
+    if abs(xi) < 1e-9:
+        return torch.exp(-z)
+    return (1 + xi * z).clamp_min(0) ** (-1 / xi)

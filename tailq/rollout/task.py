@@ -10,16 +10,14 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
 from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.table import Table
 
+from tailq.api import Run, load, predicts
 from tailq.data.dataset import load_prepared
 from tailq.device import resolve_device
 from tailq.errors import TailqError
-from tailq.evaluation.sources import read_summary
-from tailq.models.base import level_index
 from tailq.progress import progress
 from tailq.rollout.batched import simulate_batched
 from tailq.rollout.ego import EgoPolicy, load_ego
@@ -48,11 +46,10 @@ ENGINES = {"batched": simulate_batched, "highway_env": simulate_highway}
 
 
 def _check_levels(model, alphas: list[float]) -> None:
-    """The fixed levels must be among the trained ones of a model that predicts only those."""
+    """The fixed levels must be among the trained ones of a model that predicts only those
+    (a GPD variant: or beyond its tail thresholds)."""
     trained = model.fixed_levels
-    if trained is None:
-        return
-    missing = [a for a in alphas if level_index(a, trained) is None]
+    missing = [a for a in alphas if not predicts(model, a)]
     if missing:
         raise TailqError(f"rollout.alphas {missing} are not among the levels the"
                          f" {model.kind.upper()} run was trained for, {trained}")
@@ -83,8 +80,7 @@ def _platoon(learned, ego: EgoPolicy | None, followers: int, position: str) -> l
     return [ego, *drivers] if position == "leader" else [*drivers, ego]
 
 
-def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int,
-          device: torch.device) -> list[Arm]:
+def _arms(cfg: DictConfig, run: Run, n: int) -> list[Arm]:
     """Every batch of rollouts to simulate."""
     r = cfg.rollout
     ego = load_ego(str(r.ego), _params(r.ego_params)) if r.ego else None
@@ -95,10 +91,10 @@ def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int,
 
     arms, scenarios = [], np.arange(n)
     if r.policy == "model":
-        from tailq.models import load_model
-
-        model = load_model(run_dir / "model.pt", map_location=device)
-        name = str(summary.get("name") or model.kind.upper())
+        model, name = run.model, run.name
+        if r.mode != "fixed" and not callable(getattr(model, "sample", None)):
+            raise TailqError(f"rollout.variant={r.variant}: {name} predicts only the levels"
+                             f" {model.fixed_levels}; use rollout.mode=fixed")
         alphas = [float(a) for a in r.alphas]
         k = int(r.samples)
         if r.mode in ("fixed", "both"):
@@ -168,13 +164,14 @@ def run(cfg: DictConfig) -> Path:
     r = cfg.rollout
     device = resolve_device(cfg.device)
     run_dir = Path(str(cfg.run))
-    summary = read_summary(run_dir)
+    learned = load(run_dir, variant=r.variant, device=device)
+    summary = learned.summary
     prepared = load_prepared(summary["dataset"])
     sc = held_out_scenarios(prepared, float(r.duration), int(r.scenarios), int(r.seed))
 
     events = [Event(float(e.start), float(e.duration), float(e.accel)) for e in r.events]
     sc = script_leader(sc, str(r.leader), events)
-    arms = _arms(cfg, run_dir, summary, sc.count, device)
+    arms = _arms(cfg, learned, sc.count)
 
     simulate, results = ENGINES[str(r.engine)], []
     for arm in arms:
@@ -199,7 +196,7 @@ def run(cfg: DictConfig) -> Path:
     ego_position = (1 if r.ego_position == "leader" else int(r.followers) + 1) if r.ego else None
     metrics = {
         **provenance(),
-        "run": str(run_dir.resolve()), "model": summary.get("name"),
+        "run": str(run_dir.resolve()), "model": summary.get("name"), "variant": r.variant,
         "dataset": str(prepared.path), "engine": str(r.engine), "scenarios": sc.count,
         "duration_s": sc.steps * sc.dt, "steps": sc.steps, "frame_rate": sc.frame_rate,
         "dhw_definition": sc.dhw_definition,
