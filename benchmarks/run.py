@@ -51,6 +51,8 @@ BENCHES = [
     ("evaluate", "evaluate: 1 M rows x 9 levels x 6 models", "benchmarks.bench_evaluate",
      ["--rows", "100000", "--real-rows", "10000", "--repeats", "1"] if QUICK else
      ["--real-rows", "1000000", "--repeats", "1"], True),
+    ("api", "tailq.load: Run.quantiles from a DataFrame vs the bare tensor call",
+     "benchmarks.bench_api", ["--rows", "100000", "--repeats", "1"] if QUICK else [], True),
     ("safety", "an ACC under test among learned tail drivers", "benchmarks.bench_safety",
      ["--recordings", "1", "--minutes", "2", "--scenarios", "5", "--samples", "2"] if QUICK
      else [], True),
