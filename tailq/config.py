@@ -437,8 +437,8 @@ class ExportConfig:
     paths: PathsConfig = field(default_factory=PathsConfig)
     run: str = MISSING  # a training run directory
     format: str = field(default="onnx", metadata=rule(one_of("onnx", "torchscript")))
-    variant: str | None = field(  # the run's GPD tail (tail=gpd) instead of the model itself
-        default=None, metadata=rule(one_of(None, "GPD", "conformal")))
+    variant: str | None = field(  # gpd: the run's GPD tail (tail=gpd) around the model
+        default=None, metadata=rule(one_of(None, *VARIANTS)))
     # levels of the check against the PyTorch model; null = the run's levels
     levels: list[float] | None = field(default=None, metadata=rule(levels))
     verify_rows: int = field(default=4096, metadata=rule(at_least(1)))  # first test rows checked

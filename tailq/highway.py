@@ -38,19 +38,14 @@ _DRIVER: Driver | None = None
 
 
 def _load_run(run_dir: str | Path, variant: str | None):
-    """The run's model (or its ``variant``: ``GPD``, ``conformal``), summary and prepared
-    dataset, through the loaders evaluate and rollout use: the one seam to the model, for
-    this module and ``tailq export``."""
+    """The run's model (or its ``variant``: ``gpd``, ``conformal``), summary and prepared
+    dataset, through :func:`tailq.load`: the one seam to the model, for this module and
+    ``tailq export``."""
+    from tailq.api import load
     from tailq.data.dataset import load_prepared
-    from tailq.evaluation.sources import find_runs, load_methods
 
-    methods = load_methods(find_runs(run_dir)[:1])
-    chosen = [m for m in methods if m.summary.get("variant") == variant]
-    if not chosen:
-        known = [m.summary["variant"] for m in methods if m.summary.get("variant")]
-        raise TailqError(f"{run_dir}: no variant {variant!r}; this run has"
-                         f" {['none', *known]}")
-    return chosen[0].model, chosen[0].summary, load_prepared(chosen[0].summary["dataset"])
+    run = load(run_dir, variant)
+    return run.model, run.summary, load_prepared(run.summary["dataset"])
 
 
 def configure(
@@ -65,7 +60,7 @@ def configure(
             ``"sample"`` (a fresh α ~ U(0, 1) per vehicle and step: a draw from the model), or
             a :class:`~tailq.rollout.processes.LevelProcess` whose driver i is the i-th
             vehicle created on a road (so it needs at least as many drivers as vehicles).
-        variant: ``"GPD"`` or ``"conformal"`` for the run's fitted tail or calibration.
+        variant: ``"gpd"`` or ``"conformal"`` for the run's fitted tail or calibration.
         seed: The sampled levels' seed (``level="sample"``).
 
     Returns:
