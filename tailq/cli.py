@@ -5,11 +5,13 @@ from __future__ import annotations
 import importlib
 import os
 import shlex
+import signal
 import sys
+import threading
 import traceback
 from typing import NamedTuple
 
-from tailq.errors import TailqError, user_message
+from tailq.errors import Interrupted, TailqError, Terminated, user_message
 
 __all__ = ["Subcommand", "SUBCOMMANDS", "main"]
 
@@ -36,7 +38,19 @@ SUBCOMMANDS: dict[str, Subcommand] = {
         "tailq.rollout",
         "closed-loop vehicle-following rollouts of trained models in highway-env"),
 }
-EXIT_USER, EXIT_INTERRUPT = 2, 130
+EXIT_USER, EXIT_INTERRUPT, EXIT_TERMINATED = 2, 130, 128 + signal.SIGTERM
+_main_pid = os.getpid()
+_terminated: list[int] = []  # non-empty once SIGTERM came: the exit code is 143, not 130
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    """SIGTERM as a KeyboardInterrupt, so that it runs the cleanup Ctrl-C runs."""
+    if os.getpid() != _main_pid:  # a forked worker: die as SIGTERM would have it
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
+    _terminated.append(os.getpid())
+    raise Terminated
 
 
 def _usage() -> str:
@@ -120,8 +134,15 @@ def _hydra(name: str, rest: list[str]) -> int:
     os.environ["HYDRA_FULL_ERROR"] = "1"
     # argv[0] names the program for Hydra's --help and --shell-completion install.
     sys.argv = ["tailq", *rest]
-    hydra.main(config_path=str(config.CONF_DIR), config_name=name,
-               version_base="1.3")(_task(name))()
+    try:
+        hydra.main(config_path=str(config.CONF_DIR), config_name=name,
+                   version_base="1.3")(_task(name))()
+    except KeyboardInterrupt:
+        sweep.abandon(interrupted=True)
+        raise
+    except Exception:
+        sweep.abandon(interrupted=False)
+        raise
     sweep.raise_pending()
     return sweep.exit_code()
 
@@ -149,19 +170,29 @@ def main(argv: list[str] | None = None) -> int:
     if name not in SUBCOMMANDS:
         print(f"error: unknown subcommand {name!r}\n\n{_usage()}", file=sys.stderr)
         return EXIT_USER
+    _terminated.clear()
+    handled = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if handled else None
     try:
         return _hydra(name, rest)
-    except KeyboardInterrupt:
-        print("error: interrupted; completed outputs are kept, unfinished ones removed",
-              file=sys.stderr)
-        return EXIT_INTERRUPT
+    except KeyboardInterrupt as err:
+        how = "terminated (SIGTERM)" if _terminated else "interrupted"
+        message = err.args[0] if err.args else (
+            f"{how}; completed outputs are kept, unfinished ones removed")
+        print(f"error: {message}", file=sys.stderr)
+        return EXIT_TERMINATED if _terminated else EXIT_INTERRUPT
     except Exception as err:
         message = user_message(err)
         if message is None or os.environ.get("TAILQ_TRACEBACK") == "1":
             traceback.print_exc()  # a bug in tailq: the traceback is the bug report
             return 1
         print(f"error: {message}", file=sys.stderr)
+        if isinstance(err, Interrupted) and _terminated:
+            return EXIT_TERMINATED
         return err.exit_code if isinstance(err, TailqError) else EXIT_USER
+    finally:
+        if handled:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

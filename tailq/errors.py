@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import errno
 
-__all__ = ["TailqError", "InputError", "Interrupted", "describe_os_error", "user_message"]
+__all__ = ["TailqError", "InputError", "Interrupted", "Terminated", "describe_os_error",
+           "user_message"]
 
 
 class TailqError(Exception):
@@ -17,6 +18,13 @@ class Interrupted(TailqError):
     """Ctrl-C (or SIGTERM) with a message saying what was kept and how to continue."""
 
     exit_code = 130
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (sent by SLURM, Kubernetes, ``timeout``), raised by the CLI's handler as a
+    KeyboardInterrupt, so that the cleanup that Ctrl-C runs runs for it too; exit 143."""
+
+    exit_code = 143
 
 
 class InputError(TailqError):

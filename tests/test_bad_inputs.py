@@ -3,6 +3,7 @@ the problem, no traceback, and writes nothing."""
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import shutil
@@ -565,29 +566,114 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, built: Built
     assert [p.name for p in tmp_path.iterdir()] == []
 
 
-def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path: Path, built: Built):
-    # Files, not pipes: the exit code is the question, not whoever else holds the streams.
-    out_path, err_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
-    with open(out_path, "w") as out, open(err_path, "w") as err:
+def _start(args: list[str], tmp_path: Path, code: str | None = None
+           ) -> tuple[subprocess.Popen, Path]:
+    """``tailq <args>`` (or ``python -c code <args>``) in the background, its stderr in a
+    file: the exit code is the question, not whoever else holds a pipe."""
+    err_path = tmp_path / "stderr.txt"
+    cmd = [sys.executable, *(["-c", code] if code else ["-m", "tailq"]), *args]
+    with open(tmp_path / "stdout.txt", "w") as out, open(err_path, "w") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "tailq", "train", f"dataset={built.dataset}", "model=aqf",
-             "trainer.epochs=500", "trainer.patience=500", "trainer.batch_size=16",
-             "progress=true", f"paths.root={tmp_path / 'out'}"],
-            cwd=tmp_path, stdout=out, stderr=err,
+            cmd, cwd=tmp_path, stdout=out, stderr=err,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
             # a shell starts background jobs with SIGINT ignored, and children inherit that
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not list(tmp_path.glob("out/train/*/last.pt")):
-            time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
-    err = err_path.read_text()
-    assert proc.returncode == 130, err[-2000:]
-    assert "Traceback" not in err
-    error_lines = [line for line in err.splitlines() if line.startswith("error: ")]
-    assert len(error_lines) == 1 and "resume=" in error_lines[0], err
+    return proc, err_path
+
+
+def _signal_at(proc: subprocess.Popen, err_path: Path, marker: str, sig: int) -> str:
+    """Send ``sig`` once ``marker`` is on stderr; the whole stderr once it has exited."""
+    deadline = time.monotonic() + 240
+    while marker not in err_path.read_text() and proc.poll() is None:
+        assert time.monotonic() < deadline, err_path.read_text()[-2000:]
+        time.sleep(0.1)
+    assert proc.poll() is None, err_path.read_text()[-2000:]  # it ended before the marker
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # it ran on past the signal
+        proc.wait()
+        raise AssertionError(f"still running 120 s after {sig!r}") from None
+    return err_path.read_text()
+
+
+def _one_error_line(err: str, *needles: str) -> str:
+    assert "Traceback" not in err, err[-3000:]
+    lines = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(lines) == 1, err[-3000:]
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+INTERRUPTS = [pytest.param(signal.SIGINT, 130, id="ctrl-c"),
+              pytest.param(signal.SIGTERM, 143, id="sigterm")]
+LONG_TRAINING = ["trainer.epochs=500", "trainer.patience=500", "trainer.batch_size=16",
+                 "progress=true"]
+FIRST_EPOCH = "train epoch: 1/"  # printed once last.pt holds the first epoch
+
+
+@pytest.mark.parametrize(("sig", "code"), INTERRUPTS)
+def test_an_interrupted_training_is_one_line_and_stays_resumable(tmp_path: Path, built: Built,
+                                                                 sig, code):
+    proc, err_path = _start(["train", f"dataset={built.dataset}", "model=dgp", *LONG_TRAINING,
+                             f"paths.root={tmp_path / 'out'}"], tmp_path)
+    err = _signal_at(proc, err_path, FIRST_EPOCH, sig)
+    assert proc.returncode == code, err[-2000:]
+    _one_error_line(err, "resume=")
     run = next(tmp_path.glob("out/train/*"))
     assert (run / "last.pt").is_file() and not list(run.glob(".*.tmp"))
+
+
+# write the tables, then wait for the signal: the moment the old code left them behind
+_HELD_AFTER_THE_TABLES = """
+import signal, sys
+from tailq.evaluation import tables
+real = tables.write_tables
+def held(*args, **kwargs):
+    real(*args, **kwargs)
+    print("tables written", file=sys.stderr, flush=True)
+    signal.pause()
+tables.write_tables = held
+from tailq.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("sub", ["evaluate", "report"])
+def test_sigterm_while_writing_outputs_is_exit_143_and_leaves_nothing(tmp_path: Path,
+                                                                      built: Built, sub):
+    source = f"run={built.qr}" if sub == "evaluate" else f"runs=[{built.qr}]"
+    proc, err_path = _start([sub, source, "bootstrap.n=2", "figures=false", "progress=false",
+                             f"paths.root={tmp_path / 'out'}"], tmp_path,
+                            code=_HELD_AFTER_THE_TABLES)
+    err = _signal_at(proc, err_path, "tables written", signal.SIGTERM)
+    assert proc.returncode == 143, err[-2000:]
+    _one_error_line(err, "terminated (SIGTERM)")
+    assert list((tmp_path / "out" / sub).iterdir()) == []
+
+
+@pytest.mark.parametrize("launcher", ["basic", "local"])
+def test_ctrl_c_stops_a_sweep_and_records_what_ran(tmp_path: Path, built: Built, launcher):
+    if launcher == "local":
+        pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    extra = ["hydra/launcher=local", "hydra.launcher.n_jobs=2"] if launcher == "local" else []
+    proc, err_path = _start(["train", "-m", *extra, f"dataset={built.dataset}",
+                             "model=dgp,qr,dgp", *LONG_TRAINING, f"paths.root={tmp_path}"],
+                            tmp_path)
+    err = _signal_at(proc, err_path, FIRST_EPOCH, signal.SIGINT)
+    assert proc.returncode == 130, err[-2000:]
+    _one_error_line(err, "interrupted")
+    (sweep_dir,) = tmp_path.glob("sweeps/*")
+    outcome = json.loads((sweep_dir / "sweep.json").read_text())
+    assert outcome["stopped"] == "interrupted" and outcome["done"] == 0, outcome
+    assert {j["status"] for j in outcome["jobs"]} == {"interrupted"}, outcome
+    # the job that reached its first epoch, and for joblib maybe the one beside it; never
+    # the third
+    assert len(outcome["jobs"]) in ((1, 2) if launcher == "local" else (1,)), outcome
+    stdout = (tmp_path / "stdout.txt").read_text()
+    assert stdout.splitlines()[-1] == f"output: {sweep_dir}", stdout
 
 
 def test_killing_prepare_kills_its_workers(tmp_path: Path):
