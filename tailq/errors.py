@@ -5,7 +5,7 @@ from __future__ import annotations
 import errno
 
 __all__ = ["TailqError", "InputError", "Interrupted", "Terminated", "describe_os_error",
-           "user_message"]
+           "describe_yaml_error", "user_message"]
 
 
 class TailqError(Exception):
@@ -95,6 +95,24 @@ def _one_line(err: BaseException) -> str:
     return ": ".join(parts)
 
 
+def describe_yaml_error(err: Exception) -> str:
+    """A YAML file that does not parse, as one line naming the file, line and column.
+
+    Example:
+        >>> import yaml
+        >>> try:
+        ...     yaml.safe_load("a: [1, 2")
+        ... except yaml.YAMLError as err:
+        ...     describe_yaml_error(err)  # doctest: +ELLIPSIS
+        "<unicode string>: line 1, column 9: not valid YAML (expected ',' or ']', ...)"
+    """
+    mark = getattr(err, "problem_mark", None)
+    where = (f"{mark.name}: line {mark.line + 1}, column {mark.column + 1}: " if mark
+             else "")
+    problem = getattr(err, "problem", None) or str(err).strip().splitlines()[0]
+    return f"{where}not valid YAML ({problem})"
+
+
 def _is_config_error(err: BaseException) -> bool:
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
@@ -109,8 +127,12 @@ def user_message(err: BaseException) -> str | None:
         >>> user_message(TailqError("run x: missing")), user_message(ZeroDivisionError())
         ('run x: missing', None)
     """
+    import yaml
+
     if isinstance(err, TailqError):
         return str(err)
+    if isinstance(err, yaml.YAMLError):  # a preset under --config-dir, a run's config.yaml
+        return f"config: {describe_yaml_error(err)}"
     if _is_config_error(err):  # before OSError: Hydra's missing config is an IOError too
         return f"config: {_one_line(err)}"
     if isinstance(err, OSError):

@@ -31,6 +31,7 @@ __all__ = [
     "provenance",
     "umask_mode",
     "read_json",
+    "read_yaml",
     "discard_on_failure",
     "remove_stale_temps",
     "fsync_dir",
@@ -259,6 +260,51 @@ def read_json(path: str | Path, what: str) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise TailqError(f"{path}: not a valid {what} (a JSON object is expected)")
     return obj
+
+
+def read_yaml(path: str | Path, what: str, required: tuple[str, ...] = ()) -> Any:
+    """A YAML mapping file written by tailq (``what`` names it in the error) as a DictConfig
+    holding the dotted keys ``required``, or a :class:`TailqError` saying why it cannot be
+    used: missing, not UTF-8, not YAML, not a mapping, cut short.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> bad = pathlib.Path(tempfile.mkdtemp()) / "config.yaml"
+        >>> _ = bad.write_text("model:\\n  kind: qr\\n")
+        >>> try:
+        ...     read_yaml(bad, "run config", ("model.kind", "trainer"))
+        ... except Exception as err:
+        ...     print(str(err).split(": ", 1)[1])
+        not a valid run config (no trainer: cut short?)
+    """
+    import yaml
+    from omegaconf import DictConfig, OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from tailq.errors import TailqError, describe_yaml_error
+
+    path = Path(path)
+    try:
+        cfg = OmegaConf.load(path)  # its YAML loader reads 1e-3 as a float
+    except FileNotFoundError:
+        raise TailqError(f"{path}: missing {what}") from None
+    except UnicodeDecodeError as err:
+        raise TailqError(f"{path}: not a valid {what} (not UTF-8: {err.reason})") from None
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)  # names the file as it was opened
+        why = describe_yaml_error(err).removeprefix(f"{mark.name}: " if mark else "")
+        raise TailqError(f"{path}: not a valid {what} ({why})") from None
+    except (OmegaConfBaseException, ValueError, TypeError) as err:  # a scalar, odd keys
+        raise TailqError(f"{path}: not a valid {what} ({type(err).__name__})") from None
+    if not isinstance(cfg, DictConfig):
+        raise TailqError(f"{path}: not a valid {what} (a YAML mapping is expected)")
+    missing = [k for k in required if OmegaConf.select(cfg, k, default=_ABSENT) is _ABSENT]
+    if missing:
+        raise TailqError(f"{path}: not a valid {what} (no {', '.join(missing)}: cut short?)")
+    return cfg
+
+
+_ABSENT = object()
 
 
 def git_sha() -> str | None:

@@ -39,6 +39,7 @@ from tailq.runs import (
     discard_on_failure,
     new_run_dir,
     provenance,
+    read_yaml,
 )
 
 __all__ = ["batch_rows", "validation_scores", "validation_pinball", "fit", "run"]
@@ -305,7 +306,8 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
     run_dir = Path(str(cfg.resume))
     if not (run_dir / "last.pt").is_file() or not (run_dir / "config.yaml").is_file():
         raise TailqError(f"{run_dir}: not a resumable training run (no last.pt/config.yaml)")
-    saved = OmegaConf.load(run_dir / "config.yaml")
+    saved = read_yaml(run_dir / "config.yaml", "training run config",
+                      ("model.kind", "quantiles.levels", "trainer", "dataset"))
     # runs saved before these keys existed: trained with the plateau schedule, no tail, no
     # calibration
     for key, value in (("trainer.schedule", "plateau"), ("trainer.warmup", 0.05),
@@ -366,6 +368,7 @@ def run(cfg: DictConfig) -> Path:
         check_calibration(len(calibration[0]), cfg.quantiles.levels)
     train, val = _place([train, _tensors(prepared, "val")], device)
     if resume_state is not None:
+        logs.attach(run_dir)  # the resumed epochs are appended to the run's log.txt
         return _train_into(run_dir, cfg, model, prepared, train, val, calibration, resume_state)
     root, sub = _run_root(cfg)
     run_dir = new_run_dir(root, sub, f"{name}-{prepared.feature_set}")

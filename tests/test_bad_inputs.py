@@ -11,7 +11,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,9 +67,37 @@ class Built:
     dgp: Path
 
 
+# vehicles under test that fail (rollout.ego=tailq_test_egos:X), and one that fails to import
+EGO_MODULES = {
+    "tailq_test_egos": """
+import sys
+import numpy as np
+
+class FailsToBuild:
+    def __init__(self):
+        raise RuntimeError("no licence for this controller")
+    def act(self, v, gap, v_lead):
+        return np.zeros_like(v)
+
+class RaisesInAct:
+    def act(self, v, gap, v_lead):
+        raise ZeroDivisionError("the controller divided by zero")
+
+class ExitsInAct:
+    def act(self, v, gap, v_lead):
+        sys.exit(0)
+""",
+    "tailq_test_ego_broken": 'raise RuntimeError("this controller needs a licence server")\n',
+}
+
+
 @pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Built:
+def built(tmp_path_factory) -> Iterator[Built]:
     root = tmp_path_factory.mktemp("built")
+    egos = tmp_path_factory.mktemp("egos")  # importable, outside what a case snapshots
+    for name, source in EGO_MODULES.items():
+        (egos / f"{name}.py").write_text(source)
+    sys.path.insert(0, str(egos))
     import io
     from contextlib import redirect_stderr, redirect_stdout
 
@@ -83,7 +111,8 @@ def built(tmp_path_factory) -> Built:
     qr = cli("train", f"dataset={dataset}", "model=qr", "trainer.epochs=1",
              "quantiles.levels=[0.1,0.5,0.9]")
     dgp = cli("train", f"dataset={dataset}", "model=dgp", "trainer.epochs=1")
-    return Built(root, dataset, qr, dgp)
+    yield Built(root, dataset, qr, dgp)
+    sys.path.remove(str(egos))
 
 
 @dataclass
@@ -108,8 +137,9 @@ def case(id_: str, *needles: str, code: int = 2):
 
 
 def args_case(id_: str, args: list[str], *needles: str) -> None:
-    """A case that needs no files: the arguments alone are bad."""
-    CASES.append(Case(id_, lambda tmp, b, a=args: list(a), needles))
+    """A case that needs no files: the arguments alone are bad (``run=DGP``: the DGP run)."""
+    CASES.append(Case(id_, lambda tmp, b, a=args: [f"run={b.dgp}" if x == "run=DGP" else x
+                                                    for x in a], needles))
 
 
 # --- 1. values of the wrong type ---------------------------------------------------------
@@ -341,6 +371,95 @@ for override in ("model=dgp", "data.stride=2", "features=2d", "quantiles=tails")
           override.split("=")[0])
     def _(tmp, b, override=override):
         return ["train", f"resume={_copy_run(b, tmp)}", override]
+
+@case("config-dir-malformed-preset", "bad.yaml", "line 4", "not valid YAML")
+def _(tmp, b):
+    (tmp / "in" / "conf" / "model").mkdir(parents=True)
+    (tmp / "in" / "conf" / "model" / "bad.yaml").write_text(
+        "defaults:\n  - qr\nhparams: {hidden: [8\n")
+    return ["train", "--config-dir", str(tmp / "in" / "conf"), "model=bad",
+            f"dataset={b.dataset}"]
+
+
+for how, payload in (("not-yaml", b"model: {kind: qr\n"), ("a-list", b"[1, 2]\n"),
+                     ("empty", b""), ("binary", b"\xff\xfe\x00garbage"), ("cut-short", None)):
+    @case(f"resume-config.yaml-{how}", "config.yaml", "not a valid training run config")
+    def _(tmp, b, payload=payload):
+        run = _copy_run(b, tmp)
+        text = (run / "config.yaml").read_bytes()
+        (run / "config.yaml").write_bytes(text[: len(text) // 2] if payload is None
+                                          else payload)
+        return ["train", f"resume={run}"]
+
+
+def _nan_weights(path: Path) -> None:
+    import torch
+
+    ckpt = torch.load(path, weights_only=True)
+    name = next(n for n in ckpt["state_dict"] if not n.startswith(("norm.", "levels")))
+    ckpt["state_dict"][name].view(-1)[0] = float("nan")
+    torch.save(ckpt, path)
+
+
+for sub in ("evaluate", "rollout"):
+    @case(f"ckpt-{sub}-model.pt-nan-weight", "model.pt", "non-finite weights")
+    def _(tmp, b, sub=sub):
+        run = _copy_run(b, tmp, "dgp")
+        _nan_weights(run / "model.pt")
+        return [sub, f"run={run}"]
+
+
+@case("rollout-2d-model-on-a-1d-dataset", "model.pt", "7 features", "1d rollout")
+def _(tmp, b):
+    from tailq.models import Normalizer, build_model, save_model
+
+    run = _copy_run(b, tmp, "dgp")
+    norm = Normalizer([0.0] * 7, [1.0] * 7, [0.0] * 2, [1.0] * 2)
+    save_model(build_model("dgp", 7, 2, norm, hidden=8, depth=1), run / "model.pt")
+    return ["rollout", f"run={run}"]
+
+
+def _edit_manifest(data: Path, how: str) -> None:
+    import json
+
+    manifest = json.loads((data / "manifest.json").read_text())
+    if how == "no-norm":
+        del manifest["norm"]
+    else:  # the first feature renamed; with its norm too, only the parquet columns disagree
+        manifest["features"][0]["name"] = "gap"
+        if how == "renamed-feature-and-norm":
+            norm = manifest["norm"]["features"]
+            norm["gap"] = norm.pop("dhw")
+    (data / "manifest.json").write_text(json.dumps(manifest))
+
+
+for how, needle in (("no-norm", "no 'norm'"), ("renamed-feature", "norm has no"),
+                    ("renamed-feature-and-norm", "no column gap")):
+    for sub in ("train", "evaluate"):
+        @case(f"manifest-{how}-{sub}", "manifest.json", needle)
+        def _(tmp, b, how=how, sub=sub):
+            data = tmp / "in" / "data"
+            shutil.copytree(b.dataset, data)
+            _edit_manifest(data, how)
+            return (["train", f"dataset={data}"] if sub == "train"
+                    else ["evaluate", f"run={b.qr}", f"dataset={data}", "bootstrap.n=2"])
+
+
+for ego, params, needles in (
+    ("tailq_test_ego_broken:X", None, ("cannot import", "RuntimeError", "licence server")),
+    ("tailq_test_egos:FailsToBuild", None, ("FailsToBuild", "RuntimeError", "no licence")),
+    ("tailq_test_egos:RaisesInAct", None, ("RaisesInAct.act raised ZeroDivisionError",
+                                           "step 0")),
+    ("tailq_test_egos:ExitsInAct", None, ("ExitsInAct.act raised SystemExit",)),
+    ("../../x:Y", None, ("rollout.ego='../../x:Y'", "<module>:<Class>")),
+    (".relative:ACC", None, ("<module>:<Class>",)),
+    ("tailq.rollout.ego:ACC", "{time_gap: abc}", ("rollout.ego_params.time_gap='abc'",)),
+    ("tailq.rollout.ego:IDM", "{delta: [4]}", ("rollout.ego_params.delta",)),
+):
+    args_case(f"ego-{ego}-{params}", ["rollout", "run=DGP", f"rollout.ego={ego}",
+                                      *([f"rollout.ego_params={params}"] if params else [])],
+              *needles)
+
 
 for how in ("json-bad", "json-list", "binary", "empty"):
     @case(f"manifest-{how}", "manifest.json")

@@ -123,4 +123,35 @@ def load_prepared(path: str | Path, verify: str = "quick") -> Prepared:
     if problem or not manifest.get("outputs"):
         raise TailqError(f"{path}: corrupt prepared dataset: {problem or 'no file digests'};"
                          " run `tailq prepare` again (it rebuilds it)")
+    _check_manifest(path, manifest_path, manifest)
     return Prepared(path=path, manifest=manifest)
+
+
+def _check_manifest(path: Path, manifest_path: Path, manifest: dict) -> None:
+    """The manifest's features and actions are named, normalised and columns of every split:
+    an edited or foreign manifest fails here, as one line, not deep inside a task."""
+    def bad(why: str) -> TailqError:
+        return TailqError(f"{manifest_path}: {why}; prepare the data again")
+
+    for key in ("fingerprint", "feature_set", "features", "actions", "norm"):
+        if key not in manifest:
+            raise bad(f"no {key!r}")
+    norm = manifest["norm"]
+    groups = {}
+    for group in ("features", "actions"):
+        entries = manifest[group]
+        if not isinstance(entries, list) or not entries or not all(
+                isinstance(e, dict) and isinstance(e.get("name"), str) for e in entries):
+            raise bad(f"{group!r} is not a list of {{name: ...}}")
+        groups[group] = [e["name"] for e in entries]
+        stats = norm.get(group) if isinstance(norm, dict) else None
+        missing = [n for n in groups[group] if not isinstance(stats, dict) or not isinstance(
+            stats.get(n), dict) or not {"mean", "std"} <= set(stats[n])]
+        if missing:
+            raise bad(f"norm has no mean and std of the {group} {missing}")
+    names = groups["features"] + groups["actions"]
+    for split in SPLIT_FILES:
+        columns = set(pq.read_schema(path / split).names)
+        absent = [n for n in names if n not in columns]
+        if absent:
+            raise bad(f"{split} has no column {', '.join(absent)} that it names")

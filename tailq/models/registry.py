@@ -122,6 +122,13 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Qu
     except (KeyError, TypeError, ValueError, RuntimeError, TailqError) as err:
         raise TailqError(f"{path}: not a usable tailq model checkpoint ({_first_line(err)})"
                          ) from None
+    # training stops at a non-finite loss, so NaN or infinite weights are damage, and would
+    # give NaN quantiles that score as if they were numbers
+    bad = [name for name, t in model.state_dict().items()
+           if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise TailqError(f"{path}: not a usable tailq model checkpoint (non-finite weights in"
+                         f" {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}); train again")
     return model.eval()
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import typing
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -110,8 +111,12 @@ class EgoPolicy:
         self.ego, self.name = ego, name
 
     def act(self, obs: Observation) -> np.ndarray:
-        a = np.asarray(self.ego.act(obs.v.copy(), obs.gap.copy(), obs.v_lead.copy()),
-                       dtype=np.float64)
+        try:
+            a = np.asarray(self.ego.act(obs.v.copy(), obs.gap.copy(), obs.v_lead.copy()),
+                           dtype=np.float64)
+        except (Exception, SystemExit) as err:  # the user's code: its failure is one line
+            raise TailqError(f"rollout.ego: {self.name}.act raised {_raised(err)} at step"
+                             f" {obs.step}") from None
         if a.shape != obs.v.shape or not np.isfinite(a).all():
             raise TailqError(f"rollout.ego: {self.name}.act returned {_describe(a, obs.rows)}"
                              f" at step {obs.step} for {len(obs.v)} vehicles; it must return"
@@ -127,6 +132,28 @@ def _describe(a: np.ndarray, rows: np.ndarray) -> str:
     return f"{a[bad[0]]} for row {rows[bad[0]]}"
 
 
+def _raised(err: BaseException) -> str:
+    """An exception of the user's code as ``Type: first line``."""
+    text = str(err).strip()
+    return type(err).__name__ + (f": {text.splitlines()[0]}" if text else "")
+
+
+def _check_types(cls: type, attr: str, params: dict) -> None:
+    """Numbers for the constructor's float and int parameters (``{time_gap: abc}`` would
+    fail later, inside act)."""
+    try:
+        hints = typing.get_type_hints(cls.__init__)
+    except Exception:  # unresolvable annotations: nothing to check them against
+        return
+    for name, value in params.items():
+        want = hints.get(name)
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if want is float and not number or want is int and not (
+                number and float(value).is_integer()):
+            raise TailqError(f"rollout.ego_params.{name}={value!r}: {attr} takes a number"
+                             f" ({want.__name__}) there")
+
+
 def load_ego(path: str, params: dict | None = None) -> EgoPolicy:
     """The vehicle under test named ``module:Class``, built with ``params`` (``rollout.ego``,
     ``rollout.ego_params``).
@@ -136,13 +163,14 @@ def load_ego(path: str, params: dict | None = None) -> EgoPolicy:
         2.0
     """
     module_name, sep, attr = str(path).partition(":")
-    if not sep or not module_name or not attr:
-        raise TailqError(f"rollout.ego={path!r}: expected <module>:<Class>, e.g."
-                         " tailq.rollout.ego:ACC")
+    if not sep or not all(part.isidentifier() for part in (*module_name.split("."), attr)):
+        raise TailqError(f"rollout.ego={path!r}: expected <module>:<Class>, an importable"
+                         " dotted module name and a class name, e.g. tailq.rollout.ego:ACC")
     try:
         module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise TailqError(f"rollout.ego={path!r}: cannot import {module_name!r} ({err})") from None
+    except (Exception, SystemExit) as err:  # its import runs the user's code
+        raise TailqError(f"rollout.ego={path!r}: cannot import {module_name!r}"
+                         f" ({_raised(err)})") from None
     cls = getattr(module, attr, None)
     if cls is None or not callable(cls):
         raise TailqError(f"rollout.ego={path!r}: {module_name} has no class {attr!r}")
@@ -152,10 +180,13 @@ def load_ego(path: str, params: dict | None = None) -> EgoPolicy:
     except (TypeError, ValueError) as err:
         raise TailqError(f"rollout.ego_params={params}: {attr} does not take them ({err})"
                          ) from None
+    if isinstance(cls, type):
+        _check_types(cls, attr, params)
     try:
         ego = cls(**params)
-    except (TypeError, ValueError) as err:
-        raise TailqError(f"rollout.ego_params={params}: {attr} refused them ({err})") from None
+    except (Exception, SystemExit) as err:
+        raise TailqError(f"rollout.ego={path!r}: {attr}(**{params}) raised {_raised(err)}"
+                         ) from None
     if not isinstance(ego, VehicleUnderTest):
         raise TailqError(f"rollout.ego={path!r}: {attr} has no act(v, gap, v_lead) method")
     return EgoPolicy(ego, attr)

@@ -15,7 +15,8 @@ from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.table import Table
 
-from tailq.data.dataset import load_prepared
+from tailq.data.dataset import Prepared, load_prepared
+from tailq.data.features import FEATURE_SETS
 from tailq.device import resolve_device
 from tailq.errors import TailqError
 from tailq.evaluation.sources import read_summary
@@ -81,6 +82,18 @@ def _platoon(learned, ego: EgoPolicy | None, followers: int, position: str) -> l
     if ego is None:
         return drivers
     return [ego, *drivers] if position == "leader" else [*drivers, ego]
+
+
+def _check_features(run_dir: Path, prepared: Prepared) -> None:
+    """The model must take the states the rollout builds: those of the dataset's feature set."""
+    from tailq.models import load_model
+
+    names = FEATURE_SETS[prepared.feature_set]
+    n_features = load_model(run_dir / "model.pt").n_features
+    if n_features != len(names):
+        raise TailqError(f"{run_dir / 'model.pt'}: a model of {n_features} features"
+                         f" cannot drive the {prepared.feature_set} rollout of {prepared.path},"
+                         f" whose states have {len(names)} ({', '.join(names)})")
 
 
 def _arms(cfg: DictConfig, run_dir: Path, summary: dict, n: int,
@@ -174,6 +187,8 @@ def run(cfg: DictConfig) -> Path:
 
     events = [Event(float(e.start), float(e.duration), float(e.accel)) for e in r.events]
     sc = script_leader(sc, str(r.leader), events)
+    if r.policy == "model":
+        _check_features(run_dir, prepared)
     arms = _arms(cfg, run_dir, summary, sc.count, device)
 
     simulate, results = ENGINES[str(r.engine)], []
