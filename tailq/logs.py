@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -62,14 +63,33 @@ class _Tee(io.TextIOBase):
     def __init__(self, stream: IO[str], log: RunLog) -> None:
         self.unlogged = stream  # live progress bars draw here: control codes stay out of logs
         self._log = log
+        self._reader_gone = False
 
     def write(self, text: str) -> int:
-        self.unlogged.write(text)
+        if not self._reader_gone:
+            try:
+                self.unlogged.write(text)
+            except BrokenPipeError:
+                self._left()
         self._log.write(text)
         return len(text)
 
     def flush(self) -> None:
-        self.unlogged.flush()
+        if not self._reader_gone:
+            try:
+                self.unlogged.flush()
+            except BrokenPipeError:
+                self._left()
+
+    def _left(self) -> None:
+        """The pipe's reader has gone (``tailq prepare | head -1``): not an error, so the run
+        goes on into its log alone. The descriptor now points at /dev/null, as the Python docs
+        recommend, so that the stream's last flush at exit does not fail again."""
+        self._reader_gone = True
+        with contextlib.suppress(OSError, ValueError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self.unlogged.fileno())
+            os.close(devnull)
 
     def isatty(self) -> bool:
         return self.unlogged.isatty()

@@ -30,7 +30,15 @@ from tailq.data.scenario_tracks import scenario_frame, write_scenario_tracks
 from tailq.data.split import SPLITS, assign_splits, oversample_rare
 from tailq.errors import TailqError
 from tailq.progress import progress as progress_bar
-from tailq.runs import atomic_dir, atomic_write_json, provenance, sha256_file
+from tailq.runs import (
+    aside_path,
+    atomic_dir,
+    atomic_write_json,
+    provenance,
+    remove_stale_temps,
+    remove_tree,
+    sha256_file,
+)
 
 __all__ = ["resolve_source", "prepare_dataset", "print_summary", "run"]
 
@@ -65,13 +73,15 @@ def resolve_source(data: DictConfig, paths: DictConfig) -> tuple[Format, Path, l
 
 def _discard(directory: Path) -> None:
     """Move a corrupt dataset aside (one rename, so no reader sees it half-removed), then
-    delete it."""
-    aside = directory.with_name(f".{directory.name}.corrupt-{os.getpid()}")
+    delete it; what cannot be deleted now is named, and removed by a later prepare."""
+    aside = aside_path(directory)
     try:
         os.replace(directory, aside)
     except FileNotFoundError:  # a concurrent prepare removed it first
         return
-    shutil.rmtree(aside, ignore_errors=True)
+    if not remove_tree(aside):
+        print(f"warning: {aside}: the corrupt dataset moved aside could not be deleted; a"
+              " later tailq prepare removes it", file=sys.stderr)
 
 
 def _write_split(frame: pd.DataFrame, path: Path) -> None:
@@ -156,6 +166,7 @@ def prepare_dataset(cfg: DictConfig, progress: bool = True) -> Prepared:
     }
     fingerprint = _fingerprint(sources, settings)
     final = Path(cfg.paths.prepared) / f"{feature_set}-{fingerprint[:16]}"
+    remove_stale_temps(final.parent)  # what killed runs or failed deletions left
     if (final / "manifest.json").is_file():
         try:
             return load_prepared(final, verify=str(cfg.verify))

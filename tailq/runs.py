@@ -35,6 +35,9 @@ __all__ = [
     "discard_on_failure",
     "remove_stale_temps",
     "fsync_dir",
+    "make_dirs",
+    "remove_tree",
+    "aside_path",
 ]
 
 _HOST = "".join(c if c.isalnum() else "_" for c in socket.gethostname())[:40] or "host"
@@ -59,6 +62,48 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def aside_path(path: str | Path) -> Path:
+    """A fresh sibling name to move ``path`` aside to before deleting it: a temp's name, so
+    that if it cannot be deleted now, a later run removes it once this process is gone."""
+    path = Path(path)
+    return _temp_path(path.parent, path.name)
+
+
+def remove_tree(path: str | Path) -> bool:
+    """Delete the directory ``path``, making its read-only folders writable if that is what
+    stops it; True when it is gone."""
+    path = Path(path)
+    try:
+        shutil.rmtree(path)
+    except FileNotFoundError:
+        pass
+    except OSError:
+        for folder, _, _ in os.walk(path):
+            with contextlib.suppress(OSError):
+                os.chmod(folder, 0o700)
+        shutil.rmtree(path, ignore_errors=True)
+    return not os.path.lexists(path)
+
+
+def make_dirs(directory: str | Path) -> Path:
+    """``mkdir -p directory``, or a :class:`TailqError` naming the component that is in the
+    way: a file, or a symlink to nothing (``mkdir`` would only say "File exists")."""
+    from tailq.errors import TailqError
+
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        for part in (*reversed(directory.parents), directory):
+            if part.is_symlink() and not part.exists():
+                raise TailqError(f"{part}: a symlink to {os.readlink(part)}, which does not"
+                                 " exist; create its target or remove the link") from None
+            if part.exists() and not part.is_dir():
+                raise TailqError(f"{part}: a file, not a directory") from None
+        raise
+    return directory
+
+
 def remove_stale_temps(directory: str | Path) -> int:
     """Remove the temp files and folders a killed tailq process left in ``directory`` (only
     this host's, whose pid is gone); returns how many.
@@ -81,7 +126,7 @@ def remove_stale_temps(directory: str | Path) -> int:
             continue
         with contextlib.suppress(FileNotFoundError):
             if entry.is_dir(follow_symlinks=False):
-                shutil.rmtree(entry.path, ignore_errors=True)
+                remove_tree(entry.path)
             else:
                 os.unlink(entry.path)
             removed += 1
@@ -129,8 +174,7 @@ def new_run_dir(root: str | Path, kind: str, tag: str) -> Path:
 
     ``os.mkdir`` is atomic, so two concurrent runs (a Hydra sweep) can never share a directory.
     """
-    parent = Path(root) / kind
-    parent.mkdir(parents=True, exist_ok=True)
+    parent = make_dirs(Path(root) / kind)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     safe_tag = "".join(c if c.isalnum() or c in "-_." else "_" for c in tag)[:80]  # Hydra-safe
     for k in range(10_000):
@@ -153,7 +197,7 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
     """
     final = Path(final)
     created = [p for p in (final.parent, *final.parent.parents) if not p.exists()]
-    final.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(final.parent)
     remove_stale_temps(final.parent)
     tmp = _temp_path(final.parent, final.name)
     try:

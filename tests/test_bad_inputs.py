@@ -530,6 +530,16 @@ def _(tmp, b):
     return ["prepare", *TINY_DATA, f"paths.root={tmp / 'in' / 'root'}"]
 
 
+for sub in ("train", "evaluate"):
+    @case(f"paths-root-{sub}-a-dangling-symlink", f"out/{sub}", "a symlink to", "does not exist")
+    def _(tmp, b, sub=sub):
+        (tmp / "in" / "out").mkdir(parents=True)
+        (tmp / "in" / "out" / sub).symlink_to(tmp / "in" / "gone")
+        source = f"dataset={b.dataset}" if sub == "train" else f"run={b.qr}"
+        return [sub, source, "trainer.epochs=1" if sub == "train" else "bootstrap.n=2",
+                f"paths.root={tmp / 'in' / 'out'}"]
+
+
 @case("paths-root-not-permitted", "/sys/tailq")
 def _(tmp, b):
     return ["prepare", *TINY_DATA, "paths.root=/sys/tailq"]
@@ -890,3 +900,33 @@ def test_prepare_rebuilds_a_corrupt_dataset(tmp_path: Path, capsys, damage):
     assert (dataset / "train.parquet").read_bytes() == pristine
     load_prepared(dataset, verify="full")
     assert [p.name for p in dataset.parent.iterdir()] == [dataset.name]  # nothing left aside
+
+
+def test_a_corrupt_dataset_that_cannot_be_deleted_is_named_and_removed_later(
+        tmp_path: Path, capsys, monkeypatch):
+    from tailq import prepare, runs
+
+    args = ["prepare", *TINY_DATA, "progress=false", f"paths.root={tmp_path}"]
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    dataset = Path(out.strip().splitlines()[-1].removeprefix("output: "))
+    os.truncate(dataset / "train.parquet", 3000)
+    monkeypatch.setattr(prepare, "remove_tree", lambda path: False)  # e.g. a busy NFS file
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    (aside,) = [p for p in dataset.parent.iterdir() if p != dataset]
+    assert f"warning: {aside}: the corrupt dataset moved aside could not be deleted" in err
+    monkeypatch.undo()
+    monkeypatch.setattr(runs, "_alive", lambda pid: False)  # the next prepare is another process
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    assert [p.name for p in dataset.parent.iterdir()] == [dataset.name]
+
+
+def test_remove_tree_removes_read_only_folders(tmp_path: Path):
+    from tailq.runs import remove_tree
+
+    (tmp_path / "d" / "ro").mkdir(parents=True)
+    (tmp_path / "d" / "ro" / "f").write_text("x")
+    os.chmod(tmp_path / "d" / "ro", 0o500)
+    assert remove_tree(tmp_path / "d") and not (tmp_path / "d").exists()

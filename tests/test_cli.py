@@ -252,3 +252,31 @@ def test_a_user_config_dir_adds_presets_that_are_typed_too(tmp_path: Path):
     proc = run_cli("train", "--config-dir", str(tmp_path / "mine"), "model=small",
                    "model.hparams.hidden=wide", cwd=tmp_path, check=False)
     _one_line_error(proc, "model.hparams.hidden=wide")
+
+
+def test_a_resumed_run_appends_to_its_log(tmp_path: Path):
+    run = _train_tiny(tmp_path)
+    run_cli("train", f"resume={run}", "trainer.epochs=2", "progress=true", cwd=tmp_path)
+    log = (run / "log.txt").read_text()
+    assert "train epoch: 1/1 epochs" in log and "train epoch: 2/2 epochs" in log, log
+    assert log.count(f"output: {run}") == 2
+
+
+def test_a_sweep_with_a_config_that_does_not_compose_leaves_no_sweep_dir(tmp_path: Path):
+    proc = run_cli("train", "-m", "model=foo,qr", *TINY_DATA, f"paths.root={tmp_path / 'out'}",
+                   cwd=tmp_path, check=False)
+    _one_line_error(proc, "model/foo")
+    assert not (tmp_path / "out").exists() or list((tmp_path / "out").iterdir()) == [], (
+        list((tmp_path / "out").rglob("*")))
+
+
+def test_a_closed_stdout_is_not_an_error(tmp_path: Path):
+    # `tailq prepare ... | head -1`, with the reader gone before the first line
+    proc = subprocess.Popen([sys.executable, "-m", "tailq", "prepare", *TINY_DATA,
+                             "progress=false", f"paths.root={tmp_path}"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=300) == 0 and err == "", err
+    (dataset,) = (tmp_path / "prepared").iterdir()
+    assert (dataset / "log.txt").read_text().endswith(f"output: {dataset}\n")
