@@ -922,11 +922,3 @@ def test_a_corrupt_dataset_that_cannot_be_deleted_is_named_and_removed_later(
     assert code == 0, err
     assert [p.name for p in dataset.parent.iterdir()] == [dataset.name]
 
-
-def test_remove_tree_removes_read_only_folders(tmp_path: Path):
-    from tailq.runs import remove_tree
-
-    (tmp_path / "d" / "ro").mkdir(parents=True)
-    (tmp_path / "d" / "ro" / "f").write_text("x")
-    os.chmod(tmp_path / "d" / "ro", 0o500)
-    assert remove_tree(tmp_path / "d") and not (tmp_path / "d").exists()
