@@ -39,6 +39,7 @@ from tailq.runs import (
     discard_on_failure,
     new_run_dir,
     provenance,
+    read_yaml,
 )
 
 __all__ = ["batch_rows", "validation_scores", "validation_pinball", "fit", "run"]
@@ -308,7 +309,8 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, DictConfig, Path]:
     run_dir = Path(str(cfg.resume))
     if not (run_dir / "last.pt").is_file() or not (run_dir / "config.yaml").is_file():
         raise TailqError(f"{run_dir}: not a resumable training run (no last.pt/config.yaml)")
-    saved = OmegaConf.load(run_dir / "config.yaml")
+    saved = read_yaml(run_dir / "config.yaml", "training run config",
+                      ("model.kind", "quantiles.levels", "trainer", "dataset"))
     # runs saved before these keys existed: trained with the plateau schedule, no tail, no
     # calibration
     for key, value in (("trainer.schedule", "plateau"), ("trainer.warmup", 0.05),
@@ -446,6 +448,7 @@ def run(cfg: DictConfig) -> Path:
     train, val = _place([train, val], device)
     if resume_state is not None and all(
             OmegaConf.select(cfg, k) == OmegaConf.select(saved, k) for k in REFIT_KEYS):
+        logs.attach(run_dir)  # the resumed epochs are appended to the run's log.txt
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         return _train_into(run_dir, cfg, model, prepared, train, val, calibration, resume_state)
     if resume_state is not None:  # other fits: onto a copy, so the run is never overwritten

@@ -3,6 +3,7 @@ the problem, no traceback, and writes nothing."""
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import shutil
@@ -10,7 +11,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,9 +67,37 @@ class Built:
     dgp: Path
 
 
+# vehicles under test that fail (rollout.ego=tailq_test_egos:X), and one that fails to import
+EGO_MODULES = {
+    "tailq_test_egos": """
+import sys
+import numpy as np
+
+class FailsToBuild:
+    def __init__(self):
+        raise RuntimeError("no licence for this controller")
+    def act(self, v, gap, v_lead):
+        return np.zeros_like(v)
+
+class RaisesInAct:
+    def act(self, v, gap, v_lead):
+        raise ZeroDivisionError("the controller divided by zero")
+
+class ExitsInAct:
+    def act(self, v, gap, v_lead):
+        sys.exit(0)
+""",
+    "tailq_test_ego_broken": 'raise RuntimeError("this controller needs a licence server")\n',
+}
+
+
 @pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Built:
+def built(tmp_path_factory) -> Iterator[Built]:
     root = tmp_path_factory.mktemp("built")
+    egos = tmp_path_factory.mktemp("egos")  # importable, outside what a case snapshots
+    for name, source in EGO_MODULES.items():
+        (egos / f"{name}.py").write_text(source)
+    sys.path.insert(0, str(egos))
     import io
     from contextlib import redirect_stderr, redirect_stdout
 
@@ -82,7 +111,8 @@ def built(tmp_path_factory) -> Built:
     qr = cli("train", f"dataset={dataset}", "model=qr", "trainer.epochs=1",
              "quantiles.levels=[0.1,0.5,0.9]")
     dgp = cli("train", f"dataset={dataset}", "model=dgp", "trainer.epochs=1")
-    return Built(root, dataset, qr, dgp)
+    yield Built(root, dataset, qr, dgp)
+    sys.path.remove(str(egos))
 
 
 @dataclass
@@ -107,8 +137,9 @@ def case(id_: str, *needles: str, code: int = 2):
 
 
 def args_case(id_: str, args: list[str], *needles: str) -> None:
-    """A case that needs no files: the arguments alone are bad."""
-    CASES.append(Case(id_, lambda tmp, b, a=args: list(a), needles))
+    """A case that needs no files: the arguments alone are bad (``run=DGP``: the DGP run)."""
+    CASES.append(Case(id_, lambda tmp, b, a=args: [f"run={b.dgp}" if x == "run=DGP" else x
+                                                    for x in a], needles))
 
 
 # --- 1. values of the wrong type ---------------------------------------------------------
@@ -341,6 +372,95 @@ for override in ("model=dgp", "data.stride=2", "features=2d", "quantiles=tails")
     def _(tmp, b, override=override):
         return ["train", f"resume={_copy_run(b, tmp)}", override]
 
+@case("config-dir-malformed-preset", "bad.yaml", "line 4", "not valid YAML")
+def _(tmp, b):
+    (tmp / "in" / "conf" / "model").mkdir(parents=True)
+    (tmp / "in" / "conf" / "model" / "bad.yaml").write_text(
+        "defaults:\n  - qr\nhparams: {hidden: [8\n")
+    return ["train", "--config-dir", str(tmp / "in" / "conf"), "model=bad",
+            f"dataset={b.dataset}"]
+
+
+for how, payload in (("not-yaml", b"model: {kind: qr\n"), ("a-list", b"[1, 2]\n"),
+                     ("empty", b""), ("binary", b"\xff\xfe\x00garbage"), ("cut-short", None)):
+    @case(f"resume-config.yaml-{how}", "config.yaml", "not a valid training run config")
+    def _(tmp, b, payload=payload):
+        run = _copy_run(b, tmp)
+        text = (run / "config.yaml").read_bytes()
+        (run / "config.yaml").write_bytes(text[: len(text) // 2] if payload is None
+                                          else payload)
+        return ["train", f"resume={run}"]
+
+
+def _nan_weights(path: Path) -> None:
+    import torch
+
+    ckpt = torch.load(path, weights_only=True)
+    name = next(n for n in ckpt["state_dict"] if not n.startswith(("norm.", "levels")))
+    ckpt["state_dict"][name].view(-1)[0] = float("nan")
+    torch.save(ckpt, path)
+
+
+for sub in ("evaluate", "rollout"):
+    @case(f"ckpt-{sub}-model.pt-nan-weight", "model.pt", "non-finite weights")
+    def _(tmp, b, sub=sub):
+        run = _copy_run(b, tmp, "dgp")
+        _nan_weights(run / "model.pt")
+        return [sub, f"run={run}"]
+
+
+@case("rollout-2d-model-on-a-1d-dataset", "model.pt", "7 features", "1d rollout")
+def _(tmp, b):
+    from tailq.models import Normalizer, build_model, save_model
+
+    run = _copy_run(b, tmp, "dgp")
+    norm = Normalizer([0.0] * 7, [1.0] * 7, [0.0] * 2, [1.0] * 2)
+    save_model(build_model("dgp", 7, 2, norm, hidden=8, depth=1), run / "model.pt")
+    return ["rollout", f"run={run}"]
+
+
+def _edit_manifest(data: Path, how: str) -> None:
+    import json
+
+    manifest = json.loads((data / "manifest.json").read_text())
+    if how == "no-norm":
+        del manifest["norm"]
+    else:  # the first feature renamed; with its norm too, only the parquet columns disagree
+        manifest["features"][0]["name"] = "gap"
+        if how == "renamed-feature-and-norm":
+            norm = manifest["norm"]["features"]
+            norm["gap"] = norm.pop("dhw")
+    (data / "manifest.json").write_text(json.dumps(manifest))
+
+
+for how, needle in (("no-norm", "no 'norm'"), ("renamed-feature", "norm has no"),
+                    ("renamed-feature-and-norm", "no column gap")):
+    for sub in ("train", "evaluate"):
+        @case(f"manifest-{how}-{sub}", "manifest.json", needle)
+        def _(tmp, b, how=how, sub=sub):
+            data = tmp / "in" / "data"
+            shutil.copytree(b.dataset, data)
+            _edit_manifest(data, how)
+            return (["train", f"dataset={data}"] if sub == "train"
+                    else ["evaluate", f"run={b.qr}", f"dataset={data}", "bootstrap.n=2"])
+
+
+for ego, params, needles in (
+    ("tailq_test_ego_broken:X", None, ("cannot import", "RuntimeError", "licence server")),
+    ("tailq_test_egos:FailsToBuild", None, ("FailsToBuild", "RuntimeError", "no licence")),
+    ("tailq_test_egos:RaisesInAct", None, ("RaisesInAct.act raised ZeroDivisionError",
+                                           "step 0")),
+    ("tailq_test_egos:ExitsInAct", None, ("ExitsInAct.act raised SystemExit",)),
+    ("../../x:Y", None, ("rollout.ego='../../x:Y'", "<module>:<Class>")),
+    (".relative:ACC", None, ("<module>:<Class>",)),
+    ("tailq.rollout.ego:ACC", "{time_gap: abc}", ("rollout.ego_params.time_gap='abc'",)),
+    ("tailq.rollout.ego:IDM", "{delta: [4]}", ("rollout.ego_params.delta",)),
+):
+    args_case(f"ego-{ego}-{params}", ["rollout", "run=DGP", f"rollout.ego={ego}",
+                                      *([f"rollout.ego_params={params}"] if params else [])],
+              *needles)
+
+
 for how in ("json-bad", "json-list", "binary", "empty"):
     @case(f"manifest-{how}", "manifest.json")
     def _(tmp, b, how=how):
@@ -408,6 +528,16 @@ def _(tmp, b):
     (tmp / "in").mkdir()
     (tmp / "in" / "root").write_text("x")
     return ["prepare", *TINY_DATA, f"paths.root={tmp / 'in' / 'root'}"]
+
+
+for sub in ("train", "evaluate"):
+    @case(f"paths-root-{sub}-a-dangling-symlink", f"out/{sub}", "a symlink to", "does not exist")
+    def _(tmp, b, sub=sub):
+        (tmp / "in" / "out").mkdir(parents=True)
+        (tmp / "in" / "out" / sub).symlink_to(tmp / "in" / "gone")
+        source = f"dataset={b.dataset}" if sub == "train" else f"run={b.qr}"
+        return [sub, source, "trainer.epochs=1" if sub == "train" else "bootstrap.n=2",
+                f"paths.root={tmp / 'in' / 'out'}"]
 
 
 @case("paths-root-not-permitted", "/sys/tailq")
@@ -565,29 +695,114 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, built: Built
     assert [p.name for p in tmp_path.iterdir()] == []
 
 
-def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path: Path, built: Built):
-    # Files, not pipes: the exit code is the question, not whoever else holds the streams.
-    out_path, err_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
-    with open(out_path, "w") as out, open(err_path, "w") as err:
+def _start(args: list[str], tmp_path: Path, code: str | None = None
+           ) -> tuple[subprocess.Popen, Path]:
+    """``tailq <args>`` (or ``python -c code <args>``) in the background, its stderr in a
+    file: the exit code is the question, not whoever else holds a pipe."""
+    err_path = tmp_path / "stderr.txt"
+    cmd = [sys.executable, *(["-c", code] if code else ["-m", "tailq"]), *args]
+    with open(tmp_path / "stdout.txt", "w") as out, open(err_path, "w") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "tailq", "train", f"dataset={built.dataset}", "model=aqf",
-             "trainer.epochs=500", "trainer.patience=500", "trainer.batch_size=16",
-             "progress=true", f"paths.root={tmp_path / 'out'}"],
-            cwd=tmp_path, stdout=out, stderr=err,
+            cmd, cwd=tmp_path, stdout=out, stderr=err,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
             # a shell starts background jobs with SIGINT ignored, and children inherit that
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not list(tmp_path.glob("out/train/*/last.pt")):
-            time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
-    err = err_path.read_text()
-    assert proc.returncode == 130, err[-2000:]
-    assert "Traceback" not in err
-    error_lines = [line for line in err.splitlines() if line.startswith("error: ")]
-    assert len(error_lines) == 1 and "resume=" in error_lines[0], err
+    return proc, err_path
+
+
+def _signal_at(proc: subprocess.Popen, err_path: Path, marker: str, sig: int) -> str:
+    """Send ``sig`` once ``marker`` is on stderr; the whole stderr once it has exited."""
+    deadline = time.monotonic() + 240
+    while marker not in err_path.read_text() and proc.poll() is None:
+        assert time.monotonic() < deadline, err_path.read_text()[-2000:]
+        time.sleep(0.1)
+    assert proc.poll() is None, err_path.read_text()[-2000:]  # it ended before the marker
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # it ran on past the signal
+        proc.wait()
+        raise AssertionError(f"still running 120 s after {sig!r}") from None
+    return err_path.read_text()
+
+
+def _one_error_line(err: str, *needles: str) -> str:
+    assert "Traceback" not in err, err[-3000:]
+    lines = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(lines) == 1, err[-3000:]
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+INTERRUPTS = [pytest.param(signal.SIGINT, 130, id="ctrl-c"),
+              pytest.param(signal.SIGTERM, 143, id="sigterm")]
+LONG_TRAINING = ["trainer.epochs=500", "trainer.patience=500", "trainer.batch_size=16",
+                 "progress=true"]
+FIRST_EPOCH = "train epoch: 1/"  # printed once last.pt holds the first epoch
+
+
+@pytest.mark.parametrize(("sig", "code"), INTERRUPTS)
+def test_an_interrupted_training_is_one_line_and_stays_resumable(tmp_path: Path, built: Built,
+                                                                 sig, code):
+    proc, err_path = _start(["train", f"dataset={built.dataset}", "model=dgp", *LONG_TRAINING,
+                             f"paths.root={tmp_path / 'out'}"], tmp_path)
+    err = _signal_at(proc, err_path, FIRST_EPOCH, sig)
+    assert proc.returncode == code, err[-2000:]
+    _one_error_line(err, "resume=")
     run = next(tmp_path.glob("out/train/*"))
     assert (run / "last.pt").is_file() and not list(run.glob(".*.tmp"))
+
+
+# write the tables, then wait for the signal: the moment the old code left them behind
+_HELD_AFTER_THE_TABLES = """
+import signal, sys
+from tailq.evaluation import tables
+real = tables.write_tables
+def held(*args, **kwargs):
+    real(*args, **kwargs)
+    print("tables written", file=sys.stderr, flush=True)
+    signal.pause()
+tables.write_tables = held
+from tailq.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("sub", ["evaluate", "report"])
+def test_sigterm_while_writing_outputs_is_exit_143_and_leaves_nothing(tmp_path: Path,
+                                                                      built: Built, sub):
+    source = f"run={built.qr}" if sub == "evaluate" else f"runs=[{built.qr}]"
+    proc, err_path = _start([sub, source, "bootstrap.n=2", "figures=false", "progress=false",
+                             f"paths.root={tmp_path / 'out'}"], tmp_path,
+                            code=_HELD_AFTER_THE_TABLES)
+    err = _signal_at(proc, err_path, "tables written", signal.SIGTERM)
+    assert proc.returncode == 143, err[-2000:]
+    _one_error_line(err, "terminated (SIGTERM)")
+    assert list((tmp_path / "out" / sub).iterdir()) == []
+
+
+@pytest.mark.parametrize("launcher", ["basic", "local"])
+def test_ctrl_c_stops_a_sweep_and_records_what_ran(tmp_path: Path, built: Built, launcher):
+    if launcher == "local":
+        pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    extra = ["hydra/launcher=local", "hydra.launcher.n_jobs=2"] if launcher == "local" else []
+    proc, err_path = _start(["train", "-m", *extra, f"dataset={built.dataset}",
+                             "model=dgp,qr,dgp", *LONG_TRAINING, f"paths.root={tmp_path}"],
+                            tmp_path)
+    err = _signal_at(proc, err_path, FIRST_EPOCH, signal.SIGINT)
+    assert proc.returncode == 130, err[-2000:]
+    _one_error_line(err, "interrupted")
+    (sweep_dir,) = tmp_path.glob("sweeps/*")
+    outcome = json.loads((sweep_dir / "sweep.json").read_text())
+    assert outcome["stopped"] == "interrupted" and outcome["done"] == 0, outcome
+    assert {j["status"] for j in outcome["jobs"]} == {"interrupted"}, outcome
+    # the job that reached its first epoch, and for joblib maybe the one beside it; never
+    # the third
+    assert len(outcome["jobs"]) in ((1, 2) if launcher == "local" else (1,)), outcome
+    stdout = (tmp_path / "stdout.txt").read_text()
+    assert stdout.splitlines()[-1] == f"output: {sweep_dir}", stdout
 
 
 def test_killing_prepare_kills_its_workers(tmp_path: Path):
@@ -685,3 +900,25 @@ def test_prepare_rebuilds_a_corrupt_dataset(tmp_path: Path, capsys, damage):
     assert (dataset / "train.parquet").read_bytes() == pristine
     load_prepared(dataset, verify="full")
     assert [p.name for p in dataset.parent.iterdir()] == [dataset.name]  # nothing left aside
+
+
+def test_a_corrupt_dataset_that_cannot_be_deleted_is_named_and_removed_later(
+        tmp_path: Path, capsys, monkeypatch):
+    from tailq import prepare, runs
+
+    args = ["prepare", *TINY_DATA, "progress=false", f"paths.root={tmp_path}"]
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    dataset = Path(out.strip().splitlines()[-1].removeprefix("output: "))
+    os.truncate(dataset / "train.parquet", 3000)
+    monkeypatch.setattr(prepare, "remove_tree", lambda path: False)  # e.g. a busy NFS file
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    (aside,) = [p for p in dataset.parent.iterdir() if p != dataset]
+    assert f"warning: {aside}: the corrupt dataset moved aside could not be deleted" in err
+    monkeypatch.undo()
+    monkeypatch.setattr(runs, "_alive", lambda pid: False)  # the next prepare is another process
+    code, out, err = _run(args, tmp_path, capsys)
+    assert code == 0, err
+    assert [p.name for p in dataset.parent.iterdir()] == [dataset.name]
+

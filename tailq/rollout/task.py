@@ -15,7 +15,8 @@ from rich.console import Console
 from rich.table import Table
 
 from tailq.api import Run, load, predicts
-from tailq.data.dataset import load_prepared
+from tailq.data.dataset import Prepared, load_prepared
+from tailq.data.features import FEATURE_SETS
 from tailq.device import resolve_device
 from tailq.errors import TailqError
 from tailq.progress import progress
@@ -78,6 +79,16 @@ def _platoon(learned, ego: EgoPolicy | None, followers: int, position: str) -> l
     if ego is None:
         return drivers
     return [ego, *drivers] if position == "leader" else [*drivers, ego]
+
+
+def _check_features(run: Run, prepared: Prepared) -> None:
+    """The model must take the states the rollout builds: those of the dataset's feature set."""
+    names = FEATURE_SETS[prepared.feature_set]
+    n_features = run.base.n_features
+    if n_features != len(names):
+        raise TailqError(f"{run.path / 'model.pt'}: a model of {n_features} features"
+                         f" cannot drive the {prepared.feature_set} rollout of {prepared.path},"
+                         f" whose states have {len(names)} ({', '.join(names)})")
 
 
 def _arms(cfg: DictConfig, run: Run, n: int) -> list[Arm]:
@@ -171,6 +182,8 @@ def run(cfg: DictConfig) -> Path:
 
     events = [Event(float(e.start), float(e.duration), float(e.accel)) for e in r.events]
     sc = script_leader(sc, str(r.leader), events)
+    if r.policy == "model":
+        _check_features(learned, prepared)
     arms = _arms(cfg, learned, sc.count)
 
     simulate, results = ENGINES[str(r.engine)], []
