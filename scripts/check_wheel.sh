@@ -42,6 +42,37 @@ eval=$("$tailq" evaluate run="$run" bootstrap.n=10 progress=false | last)
 for f in "$run/model.pt" "$run/summary.json" "$run/log.txt" "$eval/metrics.json"; do
   [ -s "$f" ] || { echo "error: missing $f"; exit 1; }
 done
+
+echo "== installed: the Python API, highway-env traffic, export and a plug-in"
+py="$work/venv/bin/python"
+"$py" "$repo/examples/score_trajectories.py" "$run" > /dev/null  # tailq.load, from the wheel
+"$py" "$repo/examples/highway_env_traffic.py" "$run" --vehicles 5 --steps 10 --repeats 1 > /dev/null
+"$pip" install --quiet "$wheel[export]"  # onnx and onnxruntime
+for format in onnx torchscript; do
+  out=$("$tailq" export run="$run" format=$format verify_rows=64 | last)
+  [ -s "$out/model.json" ] || { echo "error: export $format wrote no sidecar"; exit 1; }
+done
+mkdir plugin
+cat > plugin/tq_wheel_plugin.py <<'PY'
+from dataclasses import dataclass
+
+from tailq.data.formats import register
+from tailq.data.formats.highd import HighD, HighDDataConfig
+
+
+@dataclass
+class CopyConfig(HighDDataConfig):
+    kind: str = "wheelcopy"
+
+
+@register
+class Copy(HighD):
+    name = "wheelcopy"
+    description = "highD files read by a plug-in"
+    config = CopyConfig
+PY
+PYTHONPATH=plugin TAILQ_PLUGINS=tq_wheel_plugin "$tailq" prepare data=wheelcopy \
+  data.root=recordings progress=false > /dev/null
 set +e
 "$tailq" synth recordings=abc out=x 2> err.txt
 code=$?

@@ -365,11 +365,7 @@ class Run:
         """``X`` as an (N, F) tensor of the model's dtype on its device, checked."""
         names = self.feature_names
         if isinstance(X, pd.DataFrame):
-            missing = [c for c in names if c not in X.columns]
-            if missing:
-                raise TailqError(f"X has no column {missing[0]!r} (the run's features:"
-                                 f" {', '.join(names)})")
-            X = X[list(names)]
+            X = _columns(X, names, "X", "features", names)
         return self._matrix(X, len(names), "X", names, rows=None)
 
     def _given(self, given: Data | None, n: int) -> Tensor | None:
@@ -386,11 +382,7 @@ class Run:
                  scalar: bool = False) -> Tensor:
         """Per-row values of the action dims ``names`` as an (N, len(names)) tensor."""
         if isinstance(values, pd.DataFrame):
-            missing = [c for c in names if c not in values.columns]
-            if missing:
-                raise TailqError(f"{what} has no column {missing[0]!r} (the run's actions:"
-                                 f" {', '.join(self.action_names)})")
-            values = values[list(names)]
+            values = _columns(values, names, what, "actions", self.action_names)
         elif isinstance(values, pd.Series):
             values = values.to_numpy()
         if scalar and np.ndim(values) == 0:
@@ -470,3 +462,12 @@ def _in_batches(fn: Callable[..., Tensor], s: Tensor, *others: Tensor | None) ->
     return torch.cat([fn(s[i:i + BATCH], *(o if o is None else o[i:i + BATCH] for o in others))
                       for i in range(0, max(len(s), 1), BATCH)])
 
+
+def _columns(frame: pd.DataFrame, names: Sequence[str], what: str, kind: str,
+             known: Sequence[str]) -> pd.DataFrame:
+    """The columns ``names`` of ``frame`` in that order; a missing one is a clear error."""
+    missing = [c for c in names if c not in frame.columns]
+    if missing:
+        raise TailqError(f"{what} has no column {missing[0]!r} (the run's {kind}:"
+                         f" {', '.join(known)})")
+    return frame[list(names)]

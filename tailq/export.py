@@ -16,7 +16,7 @@ from tailq.data.features import ACTION_UNITS, DHW_MIN, FEATURE_UNITS, V_EGO_MIN
 from tailq.errors import TailqError
 from tailq.highway import _load_run  # the one seam to the run's model, shared with it
 from tailq.models.base import LEVEL_TOL
-from tailq.models.tails import GPDTail, gpd_quantile
+from tailq.models.tails import GPDTail, excess_share, gpd_quantile
 from tailq.runs import (
     atomic_write_bytes,
     atomic_write_json,
@@ -98,9 +98,10 @@ class QuantileFunction(nn.Module):
             q = q[:, None]  # (N, 1, 4) against levels (L,)
         upper, lower = t.params["dims"][j]["upper"], t.params["dims"][j]["lower"]
         # GPDTail's tails, vectorised over levels (a crossing base gets a flat tail)
-        above = q[..., 3] + gpd_quantile((1 - u) / (1 - t.upper), upper["xi"],
+        above = q[..., 3] + gpd_quantile(excess_share(1 - u, 1 - t.upper, upper["rate"]),
+                                         upper["xi"],
                                          upper["beta"] * (q[..., 3] - q[..., 2]).clamp_min(0))
-        below = q[..., 0] - gpd_quantile(u / t.lower, lower["xi"],
+        below = q[..., 0] - gpd_quantile(excess_share(u, t.lower, lower["rate"]), lower["xi"],
                                          lower["beta"] * (q[..., 1] - q[..., 0]).clamp_min(0))
         tail = torch.where(u > t.upper, above, below).to(body.dtype)
         return torch.where((u > t.upper) | (u < t.lower), tail, body)

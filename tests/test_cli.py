@@ -228,7 +228,7 @@ def test_shell_completion(tmp_path: Path):
     assert install.rstrip().endswith("-F hydra_bash_completion tailq"), install[-200:]
     assert _complete("tailq tr", tmp_path) == ["train"]
     assert set(_complete("tailq ", tmp_path)) == {"synth", "prepare", "train", "evaluate",
-                                                  "report", "rollout"}
+                                                  "report", "rollout", "export"}
     assert "model=" in _complete("tailq train mod", tmp_path)
     assert {"model=qr", "model=aqf"} <= set(_complete("tailq train model=", tmp_path))
     assert "rollout." in _complete("tailq rollout roll", tmp_path)
@@ -255,7 +255,7 @@ def test_a_user_config_dir_adds_presets_that_are_typed_too(tmp_path: Path):
 
 
 def test_a_resumed_run_appends_to_its_log(tmp_path: Path):
-    run = _train_tiny(tmp_path)
+    run = _train_tiny(tmp_path, "trainer.schedule=plateau")  # a plateau run can be extended
     run_cli("train", f"resume={run}", "trainer.epochs=2", "progress=true", cwd=tmp_path)
     log = (run / "log.txt").read_text()
     assert "train epoch: 1/1 epochs" in log and "train epoch: 2/2 epochs" in log, log

@@ -84,7 +84,8 @@ def test_qr_gives_nan_at_levels_it_was_not_trained_for():
 def test_gpd_tail_is_exported(fmt):
     base = _model("QR-noncrossing", 1)
     params = {"kind": "gpd", "lower": 0.05, "inner": 0.25, "upper": 0.95, "dims": [
-        {"lower": {"xi": 0.2, "beta": 0.8}, "upper": {"xi": 2e-4, "beta": 1.3}}]}
+        {"lower": {"xi": 0.2, "beta": 0.8, "rate": 0.08},  # thresholds off nominal: the
+         "upper": {"xi": 2e-4, "beta": 1.3, "rate": 0.03}}]}  # tails extrapolate from rates
     model = GPDTail(base, params).eval()
     levels = np.float32([1e-5, 0.001, 0.01, 0.5, 0.95, 0.99, 0.99999])
     s = _states(64, 5)

@@ -11,6 +11,7 @@ import pytest
 import torch
 from conftest import StandIn, last_output, run_cli
 
+import tailq
 from tailq.errors import TailqError
 from tailq.rollout import (
     ConstantPolicy,
@@ -316,8 +317,8 @@ def test_arms_give_every_learned_vehicle_its_rollouts_level(trained, position):
     cfg = compose("rollout", [f"run={trained}", "rollout.followers=3", "rollout.mode=process",
                               "rollout.samples=2", "rollout.ego=tailq.rollout.ego:ACC",
                               f"rollout.ego_position={position}"])
-    summary = json.loads((trained / "summary.json").read_text())
-    arms = {a.name: a for a in _arms(cfg, trained, summary, 5, torch.device("cpu"))}
+    run = tailq.load(trained)
+    arms = {a.name: a for a in _arms(cfg, run, 5)}
     assert set(arms) == {"QR-process", "QR-sampled", "IDM"}
     for arm in arms.values():
         names = [d.name for d in arm.drivers]
@@ -328,8 +329,7 @@ def test_arms_give_every_learned_vehicle_its_rollouts_level(trained, position):
     centre = process.drivers[1].process.centre.reshape(len(process.scenario), 4)  # (R, M)
     np.testing.assert_allclose(centre, normal_scores(process.alpha)[:, None] + 0 * centre)
     fixed = _arms(compose("rollout", [f"run={trained}", "rollout.followers=3",
-                                      "rollout.mode=fixed"]), trained, summary, 5,
-                  torch.device("cpu"))[0]
+                                      "rollout.mode=fixed"]), run, 5)[0]
     policy = fixed.drivers[0]
     per_agent = policy.levels[policy.level_of_row].reshape(len(fixed.scenario), 3)
     np.testing.assert_array_equal(per_agent, fixed.alpha[:, None] + 0 * per_agent)

@@ -238,7 +238,7 @@ def test_2d_oracle_conditions_on_the_given_a_lon() -> None:
     q = Oracle().quantiles(s, ALPHAS, a, "2d")
     np.testing.assert_allclose(q[:, :, 1], want, rtol=1e-12)
     score = OracleScore(Oracle(), ALPHAS.tolist())
-    scored = score.add(s, a, np.ones(2, bool), "2d", VehicleBlocks.of(np.arange(2), total=2))
+    scored = score.add(s, a, "2d", VehicleBlocks.of(np.arange(2), total=2))
     np.testing.assert_allclose(scored[:, :, 1], want, rtol=1e-12)
     # without a_cond: its own a_lon quantile at each level
     own = p["lat_scale0"] + p["lat_scale_v"] * s[:, 3:4] + p["lat_scale_alon"] * np.abs(q[:, :, 0])

@@ -13,7 +13,8 @@ from torch import Tensor, nn
 from tailq.errors import TailqError
 from tailq.models.base import as_alphas, held_out_quantiles, level_index
 
-__all__ = ["fit_gpd", "gpd_quantile", "tail_levels", "fit_tails", "GPDTail"]
+__all__ = ["fit_gpd", "gpd_quantile", "excess_share", "beyond_of_share", "tail_levels",
+           "fit_tails", "GPDTail"]
 
 XI_RANGE = (-0.5, 1.0)  # shapes beyond: no finite variance (xi >= 1) or a poorly posed MLE
 # (threshold, inner) levels tail=gpd chooses from when tail.lower/inner/upper are null, outermost
@@ -179,11 +180,11 @@ def fit_tails(model: Any, s: Tensor, a: Tensor, lower: float, upper: float, inne
     return {"kind": "gpd", "lower": lower, "inner": inner, "upper": upper, "dims": dims}
 
 
-def _excess_prob(beyond: float, nominal: float, rate: float) -> float:
+def excess_share(beyond: Tensor | float, nominal: float, rate: float) -> Tensor:
     r"""The share :math:`p` of a threshold's exceedances beyond the level whose tail
     probability is ``beyond`` (:math:`1-\alpha` above, :math:`\alpha` below), for a
     threshold with tail probability ``nominal`` whose held-out exceedance ``rate`` is
-    :math:`\zeta`.
+    :math:`\zeta`; elementwise, in float64.
 
     In log-survival distance :math:`t = \log(\text{nominal}/\text{beyond}) \ge 0` and
     :math:`c = \log(\zeta/\text{nominal})`, :math:`\log(1/p) = \max(0,\ t + c \min(1,
@@ -193,13 +194,33 @@ def _excess_prob(beyond: float, nominal: float, rate: float) -> float:
     non-increasing in ``beyond`` (monotone quantiles) for either sign of :math:`c`.
 
     Example:
-        >>> round(_excess_prob(1e-4, 1e-3, 1e-3), 9), round(_excess_prob(1e-5, 1e-3, 3.5e-3), 9)
-        (0.1, 0.002857143)
-        >>> _excess_prob(1e-3, 1e-3, 3.5e-3)  # at the threshold
-        1.0
+        >>> excess_share(torch.tensor([1e-4, 1e-3], dtype=torch.float64), 1e-3, 1e-3).round(
+        ...     decimals=9).tolist()
+        [0.1, 1.0]
+        >>> round(float(excess_share(1e-5, 1e-3, 3.5e-3)), 9)  # POT: 1e-5 / 3.5e-3
+        0.002857143
     """
-    t, c = math.log(nominal / beyond), math.log(rate / nominal)
-    return math.exp(-max(0.0, t + c * min(1.0, t / JOIN)))
+    t = torch.log(nominal / torch.as_tensor(beyond, dtype=torch.float64))
+    c = math.log(rate / nominal)
+    return torch.exp(-(t + c * (t / JOIN).clamp(max=1.0)).clamp_min(0))
+
+
+def beyond_of_share(share: Tensor, nominal: float, rate: float) -> Tensor:
+    r"""The inverse of :func:`excess_share` in ``beyond``: the tail probability of the level
+    whose exceedance share is ``share`` (the outermost such level where the join is flat).
+
+    Example:
+        >>> p = excess_share(torch.tensor([1e-6, 1e-4, 9e-4], dtype=torch.float64), 1e-3, 3.5e-3)
+        >>> [round(x, 9) for x in beyond_of_share(p, 1e-3, 3.5e-3).tolist()]
+        [1e-06, 0.0001, 0.0009]
+    """
+    log_inv = -torch.log(share.double())  # (…) >= 0
+    c = math.log(rate / nominal)
+    slope = 1 + c / JOIN  # of log(1/p) in t before the join
+    t = log_inv - c
+    if slope > 0:
+        t = torch.where(log_inv <= JOIN * slope, log_inv / slope, t)
+    return nominal * torch.exp(-t)
 
 
 class GPDTail(nn.Module):
@@ -211,7 +232,7 @@ class GPDTail(nn.Module):
     mirrored below :math:`\alpha_l` with :math:`d(s) = \hat q_{\alpha_i}(s) -
     \hat q_{\alpha_l}(s)`; between the thresholds, the base model's quantiles. :math:`p` is
     the share of the threshold's exceedances beyond the level, from the held-out exceedance
-    rate :math:`\zeta` of the base's threshold quantile (:func:`_excess_prob`): exactly
+    rate :math:`\zeta` of the base's threshold quantile (:func:`excess_share`): exactly
     :math:`(1-\alpha)/\zeta` from a decade beyond the threshold, so a base whose threshold
     quantile is off still gets the right far quantiles. The tail is continuous at the
     threshold (the excess is 0 there) and non-decreasing in :math:`\alpha` (flat where the
@@ -266,15 +287,13 @@ class GPDTail(nn.Module):
                 if alpha > self.upper:
                     side = self.params["dims"][j]["upper"]
                     spread = (q[:, 3] - q[:, 2]).clamp_min(0)
-                    p = _excess_prob(1 - alpha, 1 - self.upper, side["rate"])
-                    out[:, k, j] = q[:, 3] + gpd_quantile(torch.tensor(p, dtype=torch.float64),
-                                                          side["xi"], side["beta"] * spread)
+                    p = excess_share(1 - alpha, 1 - self.upper, side["rate"])
+                    out[:, k, j] = q[:, 3] + gpd_quantile(p, side["xi"], side["beta"] * spread)
                 else:
                     side = self.params["dims"][j]["lower"]
                     spread = (q[:, 1] - q[:, 0]).clamp_min(0)
-                    p = _excess_prob(alpha, self.lower, side["rate"])
-                    out[:, k, j] = q[:, 0] - gpd_quantile(torch.tensor(p, dtype=torch.float64),
-                                                          side["xi"], side["beta"] * spread)
+                    p = excess_share(alpha, self.lower, side["rate"])
+                    out[:, k, j] = q[:, 0] - gpd_quantile(p, side["xi"], side["beta"] * spread)
                 if chained and j + 1 < d:
                     cond = cond.clone()
                     cond[:, j] = out[:, k, j]
@@ -316,10 +335,11 @@ class GPDTail(nn.Module):
             tail = out[rows]
             for j in range(self.n_actions):
                 lo, lo_spread, hi, hi_spread = self._sides(j, q)
-                up = q[:, 3, j] + gpd_quantile((1 - v[:, j]) / (1 - self.upper), hi["xi"],
-                                               hi["beta"] * hi_spread)
-                down = q[:, 0, j] - gpd_quantile(v[:, j] / self.lower, lo["xi"],
-                                                 lo["beta"] * lo_spread)
+                up = q[:, 3, j] + gpd_quantile(excess_share(1 - v[:, j], 1 - self.upper,
+                                                            hi["rate"]),
+                                               hi["xi"], hi["beta"] * hi_spread)
+                down = q[:, 0, j] - gpd_quantile(excess_share(v[:, j], self.lower, lo["rate"]),
+                                                 lo["xi"], lo["beta"] * lo_spread)
                 tail[:, j] = torch.where(v[:, j] > self.upper, up.to(s.dtype),
                                          torch.where(v[:, j] < self.lower, down.to(s.dtype),
                                                      tail[:, j]))
@@ -336,10 +356,12 @@ class GPDTail(nn.Module):
         x, out = a.double(), []
         for j in range(self.n_actions):
             lo, lo_spread, hi, hi_spread = self._sides(j, q)
-            up = 1 - (1 - self.upper) * _gpd_survival(x[:, j] - q[:, 3, j], hi["xi"],
-                                                      hi["beta"] * hi_spread)
-            down = self.lower * _gpd_survival(q[:, 0, j] - x[:, j], lo["xi"],
-                                              lo["beta"] * lo_spread)
+            up = 1 - beyond_of_share(_gpd_survival(x[:, j] - q[:, 3, j], hi["xi"],
+                                                   hi["beta"] * hi_spread),
+                                     1 - self.upper, hi["rate"])
+            down = beyond_of_share(_gpd_survival(q[:, 0, j] - x[:, j], lo["xi"],
+                                                 lo["beta"] * lo_spread),
+                                   self.lower, lo["rate"])
             out.append(torch.where(x[:, j] > q[:, 3, j], up, torch.where(
                 x[:, j] < q[:, 0, j], down, inside[:, j])))
         return torch.stack(out, -1).to(s.dtype)
