@@ -53,25 +53,8 @@ for format in onnx torchscript; do
   [ -s "$out/model.json" ] || { echo "error: export $format wrote no sidecar"; exit 1; }
 done
 mkdir plugin
-cat > plugin/tq_wheel_plugin.py <<'PY'
-from dataclasses import dataclass
-
-from tailq.data.formats import register
-from tailq.data.formats.highd import HighD, HighDDataConfig
-
-
-@dataclass
-class CopyConfig(HighDDataConfig):
-    kind: str = "wheelcopy"
-
-
-@register
-class Copy(HighD):
-    name = "wheelcopy"
-    description = "highD files read by a plug-in"
-    config = CopyConfig
-PY
-PYTHONPATH=plugin TAILQ_PLUGINS=tq_wheel_plugin "$tailq" prepare data=wheelcopy \
+cp "$repo/tests/fixtures/plugins/tq_format.py" plugin/  # the plug-in the tests use
+PYTHONPATH=plugin TAILQ_PLUGINS=tq_format "$tailq" prepare data=copyhighd \
   data.root=recordings progress=false > /dev/null
 set +e
 "$tailq" synth recordings=abc out=x 2> err.txt

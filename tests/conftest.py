@@ -14,6 +14,8 @@ import pytest
 import torch
 
 FIXTURES = Path(__file__).parent / "fixtures"
+# a plug-in registers its format on import: only the processes that load it as a plug-in may
+collect_ignore = ["fixtures/plugins"]
 EDGE = FIXTURES / "edge"  # hand-made edge cases, see fixtures/make_edge.py
 TINY = FIXTURES / "highd_tiny"  # made by `tailq synth`, see fixtures/README.md
 

@@ -9,30 +9,13 @@ import sys
 import textwrap
 from pathlib import Path
 
-from conftest import TINY, last_output
+from conftest import FIXTURES, TINY, last_output
 
 ROOT = Path(__file__).resolve().parent.parent
 
 # A throwaway plug-in package: a dataset format (highD files under another name) and a flow
 # transformer (an affine map with a fixed log-scale offset option).
-FORMAT = """
-    from dataclasses import dataclass
-
-    from tailq.data.formats import register
-    from tailq.data.formats.highd import HighD, HighDDataConfig
-
-
-    @dataclass
-    class CopyConfig(HighDDataConfig):
-        kind: str = "{name}"
-
-
-    @register
-    class Copy(HighD):
-        name = "{name}"
-        description = "highD files read by a plug-in"
-        config = CopyConfig
-"""
+FORMAT = (FIXTURES / "plugins" / "tq_format.py").read_text()  # also the wheel check's plug-in
 TRANSFORMER = """
     import torch
 
@@ -75,7 +58,7 @@ def _tailq(args: list[str], path: Path, plugins: str, cwd: Path) -> subprocess.C
 
 def test_a_plugin_format_and_transformer_train_a_run(tmp_path: Path):
     plugins = tmp_path / "site"
-    _package(plugins, "tq_format", FORMAT.format(name="copyhighd"), entry_point=True)
+    _package(plugins, "tq_format", FORMAT, entry_point=True)
     _package(plugins, "tq_coupling", TRANSFORMER.format(name="shifted"), entry_point=False)
     args = ["train", "data=copyhighd", f"data.root={TINY}", "data.stride=1",
             "data.min_follow_s=1", "model=anf", "coupling=shifted", "coupling.offset=0.25",
