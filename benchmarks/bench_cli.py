@@ -8,19 +8,38 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 __all__ = ["COMMANDS", "timings", "main"]
 
 ROOT = Path(__file__).resolve().parent.parent
-# label -> the interpreter's arguments; the first is the yardstick
+NO_CACHE = "/dev/null/tailq-cache"  # an unwritable cache: every help is rendered anew
+# label -> the interpreter's arguments and the help cache it runs with (None: a warm one,
+# filled before the timed rounds); the first is the yardstick
 COMMANDS = {
-    "python -c 'import hydra, omegaconf'": ["-c", "import hydra, omegaconf"],
-    "tailq train --help": ["-m", "tailq", "train", "--help"],
-    "tailq train trainer.epochs=abc": ["-m", "tailq", "train", "trainer.epochs=abc"],
-    "tailq train model=foo": ["-m", "tailq", "train", "model=foo"],
+    "python -c 'import hydra, omegaconf'": (["-c", "import hydra, omegaconf"], None),
+    "tailq train --help (cached)": (["-m", "tailq", "train", "--help"], None),
+    "tailq train --help (rendered: first call)": (["-m", "tailq", "train", "--help"], NO_CACHE),
+    "tailq train trainer.epochs=abc": (["-m", "tailq", "train", "trainer.epochs=abc"], None),
+    "tailq train model=foo": (["-m", "tailq", "train", "model=foo"], None),
 }
+
+
+def _run(tree: Path, label: str, cache: str) -> float:
+    args, own_cache = COMMANDS[label]
+    env = {**os.environ, "PYTHONPATH": str(tree), "TAILQ_CACHE_DIR": own_cache or cache}
+    start = time.perf_counter()
+    subprocess.run(
+        [sys.executable, *args],
+        env=env,
+        cwd=tree,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        check=False,
+    )
+    return time.perf_counter() - start
 
 
 def timings(trees: dict[str, Path], repeats: int) -> dict[tuple[str, str], float]:
@@ -29,19 +48,12 @@ def timings(trees: dict[str, Path], repeats: int) -> dict[tuple[str, str], float
     times: dict[tuple[str, str], list[float]] = {
         (tree, label): [] for tree in trees for label in COMMANDS
     }
-    for _ in range(repeats):
-        for (tree, label), runs in times.items():
-            env = {**os.environ, "PYTHONPATH": str(trees[tree])}
-            start = time.perf_counter()
-            subprocess.run(
-                [sys.executable, *COMMANDS[label]],
-                env=env,
-                cwd=trees[tree],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                check=False,
-            )
-            runs.append(time.perf_counter() - start)
+    with tempfile.TemporaryDirectory() as cache:
+        for tree, label in times:  # the warm cache's first fill, untimed
+            _run(trees[tree], label, cache)
+        for _ in range(repeats):
+            for (tree, label), runs in times.items():
+                runs.append(_run(trees[tree], label, cache))
     return {k: statistics.median(v) for k, v in times.items()}
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import shlex
@@ -157,24 +158,56 @@ def _check_flags(name: str, rest: list[str]) -> None:
     parser.parse_args(rest)
 
 
+@contextlib.contextmanager
+def _without_mode_probe(rest: list[str]):
+    """Hydra 1.3 composes the whole config once only to read ``hydra.mode``, then again to
+    run. No tailq config sets ``hydra.mode`` (a test checks every primary), so unless an
+    override does, the probe's answer is None (the -m flag decides) and it is skipped: a
+    config error or a run's start composes once, not twice."""
+    if any(arg.lstrip("+").startswith("hydra.mode") for arg in rest):
+        yield
+        return
+    from hydra._internal.hydra import Hydra
+
+    probe = Hydra.get_mode
+    Hydra.get_mode = lambda self, config_name, overrides: None  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        Hydra.get_mode = probe  # type: ignore[method-assign]
+
+
+def _help(name: str, rest: list[str]) -> str:
+    """tailq's own help (Hydra's lists every internal group, and lists them slowly: it
+    copies the config store once per group, ~8 s), from the cache where it was rendered
+    before from the same sources and arguments: rendering composes the config, which takes
+    as long as importing Hydra."""
+    from tailq import helpcache
+
+    cache_key = helpcache.key(name, rest)
+    text = helpcache.read(cache_key) if cache_key else None
+    if text is None:
+        from tailq import config, helptext
+
+        config.register(name)
+        _check_flags(name, rest)
+        overrides = [a for a in rest if not a.startswith("-")]
+        text = helptext.render(name, SUBCOMMANDS[name].help, overrides)
+        if cache_key:
+            helpcache.write(cache_key, text)
+    return text
+
+
 def _hydra(name: str, rest: list[str]) -> int:
+    if "--help" in rest or "-h" in rest:
+        print(_help(name, rest))
+        return 0
     import hydra
 
     from tailq import config, sweep
 
-    config.register()
+    config.register(name)
     _check_flags(name, rest)
-    if "--help" in rest or "-h" in rest:
-        # tailq's own help: Hydra's lists every internal group, and lists them slowly (it
-        # copies the config store once per group: ~8 s)
-        from tailq import helptext
-
-        print(
-            helptext.render(
-                name, SUBCOMMANDS[name].help, [a for a in rest if not a.startswith("-")]
-            )
-        )
-        return 0
     # Hydra's own error printing is several lines and exit 1: let its errors reach this
     # function, which prints one line and exits 2.
     os.environ["HYDRA_FULL_ERROR"] = "1"
@@ -183,9 +216,10 @@ def _hydra(name: str, rest: list[str]) -> int:
     # the command as typed, for the provenance of every process of the run (sweep jobs too)
     os.environ[COMMAND_ENV] = shlex.join(["tailq", name, *rest])
     try:
-        hydra.main(config_path=str(config.CONF_DIR), config_name=name, version_base="1.3")(
-            _task(name)
-        )()
+        with _without_mode_probe(rest):
+            hydra.main(config_path=str(config.CONF_DIR), config_name=name, version_base="1.3")(
+                _task(name)
+            )()
     except KeyboardInterrupt:
         sweep.abandon(interrupted=True)
         raise

@@ -302,24 +302,27 @@ PRIMARY = {
     "risk": RiskConfig,
     "export": ExportConfig,
 }
-_registered = False
+_registered: set[str] = set()  # what the ConfigStore holds: "" (the groups' schemas), primaries
 
 
-def register() -> None:
-    """Store every schema in Hydra's ConfigStore (idempotent).
+def register(primary: str | None = None) -> None:
+    """Store the schemas in Hydra's ConfigStore (idempotent): every group option's, and the
+    primary schema of ``primary`` (of every subcommand when None; one start composes one
+    subcommand, and each primary schema costs ~10 ms to store).
 
     The YAML files under ``conf/`` name them in their defaults lists: a primary config starts
     from ``schema/<subcommand>``, and an option of a group whose options differ in their keys
     (``data``, ``balance``, ``model``, ``coupling``) from ``/schema/<group>/<option>``.
     """
-    global _registered
-    if _registered:
-        return
     from hydra.core.config_store import ConfigStore
 
     cs = ConfigStore.instance()
-    for name, node in PRIMARY.items():
-        cs.store(group="schema", name=name, node=node)
+    for name in PRIMARY if primary is None else (primary,):
+        if name not in _registered:
+            cs.store(group="schema", name=name, node=PRIMARY[name])
+            _registered.add(name)
+    if "" in _registered:
+        return
     cs.store(group="schema/data", name="synthetic", node=SyntheticDataConfig)
     for name, fmt in FORMATS.items():
         cs.store(group="schema/data", name=name, node=fmt.config)
@@ -335,7 +338,7 @@ def register() -> None:
         for name in options:
             if not (CONF_DIR / group / f"{name}.yaml").is_file():
                 cs.store(group=group, name=name, node=cs.load(f"schema/{group}/{name}.yaml").node)
-    _registered = True
+    _registered.add("")
 
 
 def compose(config: str, overrides: list[str] | None = None) -> DictConfig:
@@ -348,6 +351,6 @@ def compose(config: str, overrides: list[str] | None = None) -> DictConfig:
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
-    register()
+    register(config)
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return hydra_compose(config_name=config, overrides=list(overrides or []))

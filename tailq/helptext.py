@@ -46,7 +46,7 @@ def render(name: str, summary: str, overrides: list[str]) -> str:
 
     from tailq import config
 
-    config.register()
+    config.register(name)
     with initialize_config_dir(config_dir=str(config.CONF_DIR), version_base="1.3"):
         cfg = compose(config_name=name, overrides=overrides, return_hydra_config=True)
     choices = dict(cfg.hydra.runtime.choices)

@@ -14,7 +14,8 @@ from highway_env.vehicle.kinematics import Vehicle
 from tailq.data.features import V_EGO_MIN
 from tailq.errors import TailqError
 from tailq.models.base import level_index
-from tailq.rollout.dynamics import SPEED_RANGE, limit_acceleration, net_gap, observe
+from tailq.rollout.dynamics import limit_acceleration, net_gap, observe
+from tailq.rollout.options import SPEED_RANGE
 from tailq.rollout.policies import Policy, QuantilePolicy, SampledPolicy
 from tailq.rollout.processes import LevelProcess, ProcessPolicy
 

@@ -20,6 +20,20 @@ EDGE = FIXTURES / "edge"  # hand-made edge cases, see fixtures/make_edge.py
 TINY = FIXTURES / "highd_tiny"  # made by `tailq synth`, see fixtures/README.md
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _help_cache(tmp_path_factory):
+    """The tests' ``--help`` texts are cached in a directory of their own, not the user's."""
+    from tailq import helpcache
+
+    previous = os.environ.get(helpcache.ENV)
+    os.environ[helpcache.ENV] = str(tmp_path_factory.mktemp("help-cache"))
+    yield
+    if previous is None:
+        del os.environ[helpcache.ENV]
+    else:
+        os.environ[helpcache.ENV] = previous
+
+
 def run_cli(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
     """Run ``tailq <args>`` in a subprocess, as a user's shell script would."""
     env = {**os.environ, "HYDRA_FULL_ERROR": "0"}

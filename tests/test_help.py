@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 
-from tailq.cli import main
-from tailq.config import NOT_HPARAMS, hparams_schema
+from tailq import helpcache, plugins
+from tailq.cli import _without_mode_probe, main
+from tailq.config import CONF_DIR, NOT_HPARAMS, PRIMARY, hparams_schema, register
 from tailq.models import catalog
 
 
@@ -149,14 +154,16 @@ def test_threads_below_one_is_a_config_error(capsys, tmp_path):
     assert capsys.readouterr().err.strip() == "error: config: threads=0: must be >= 1"
 
 
-def test_the_idm_dataclass_is_the_rollout_idm_schema(capsys, tmp_path):
+def test_the_idm_parameters_are_the_rollout_idm_schema(capsys, tmp_path):
     from omegaconf import OmegaConf
 
     from tailq.config import compose
     from tailq.rollout.ego import IDM
+    from tailq.rollout.options import IDMParams
 
     idm = compose("rollout", ["run=x", "rollout.idm.v0=30"]).rollout.idm
-    assert OmegaConf.get_type(idm) is IDM and OmegaConf.to_object(idm) == IDM(v0=30.0)
+    assert OmegaConf.get_type(idm) is IDMParams and issubclass(IDM, IDMParams)
+    assert IDM(**vars(OmegaConf.to_object(idm))) == IDM(v0=30.0)
     assert main(["rollout", "run=x", "rollout.idm.s0=0", f"paths.root={tmp_path}"]) == 2
     assert capsys.readouterr().err.strip() == (
         "error: config: rollout.idm.s0=0.0: must be a positive number"
@@ -192,3 +199,93 @@ def test_sample_filters_read_every_field_of_the_data_config():
         drop_overrides=False,
     )
     assert type(filters.stride) is int and type(filters.thw_max) is float
+
+
+def _fresh(argv: list[str], **env: str) -> tuple[int, bool, str]:
+    """``tailq <argv>`` in a fresh interpreter: its exit code, whether it imported Hydra,
+    its stdout."""
+    script = (
+        "import json, sys\nfrom tailq.cli import main\ncode = main(sys.argv[1:])\n"
+        "print(json.dumps([code, 'hydra' in sys.modules]), file=sys.stderr)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, *argv],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        check=False,
+    )
+    code, hydra = json.loads(proc.stderr.strip().splitlines()[-1])
+    return code, hydra, proc.stdout
+
+
+def test_a_help_rendered_once_is_read_from_the_cache_without_hydra(tmp_path):
+    cache = {helpcache.ENV: str(tmp_path)}
+    first = _fresh(["train", "model=aqf", "--help"], **cache)
+    again = _fresh(["train", "model=aqf", "--help"], **cache)
+    other = _fresh(["train", "--help"], **cache)
+    assert first[:2] == (0, True) and again[:2] == (0, False) and again[2] == first[2]
+    assert other[1] and other[2] != first[2]  # other arguments: another text, rendered
+    assert "aqf*" in first[2] and "qr*" in other[2]
+    assert len(list(tmp_path.glob("help-*.txt"))) == 2
+
+
+def test_help_is_rendered_with_plugins_or_an_unwritable_cache(tmp_path):
+    with_plugin = {helpcache.ENV: str(tmp_path), plugins.ENV: "json"}
+    assert _fresh(["train", "--help"], **with_plugin)[:2] == (0, True)
+    assert _fresh(["train", "--help"], **with_plugin)[:2] == (0, True)
+    assert not list(tmp_path.iterdir())
+    unwritable = {helpcache.ENV: "/dev/null/tailq-cache"}
+    code, hydra, text = _fresh(["train", "--help"], **unwritable)
+    assert (code, hydra) == (0, True) and "Config groups" in text
+
+
+def test_help_after_registrations_in_this_process_is_never_cached():
+    # this process imported tailq.config (and so the registries a script may add to)
+    assert helpcache.key("train", ["--help"]) is None
+
+
+def test_the_cache_keeps_the_newest_texts(tmp_path, monkeypatch):
+    monkeypatch.setenv(helpcache.ENV, str(tmp_path))
+    monkeypatch.setattr(helpcache, "KEEP", 2)
+    for k in "abc":
+        helpcache.write(k, k * 3)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["help-b.txt", "help-c.txt"]
+    assert helpcache.read("c") == "ccc" and helpcache.read("a") is None
+
+
+@pytest.mark.parametrize("name", sorted(PRIMARY))
+def test_no_primary_config_sets_hydra_mode(name):
+    # what makes skipping Hydra's mode probe (cli._without_mode_probe) exact
+    from hydra import compose, initialize_config_dir
+
+    register(name)
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(config_name=name, return_hydra_config=True)
+    assert cfg.hydra.mode is None
+
+
+def test_the_mode_probe_is_skipped_unless_an_override_sets_the_mode():
+    from hydra._internal.hydra import Hydra
+
+    probe = Hydra.get_mode
+    with _without_mode_probe(["trainer.epochs=3"]):
+        assert Hydra.get_mode is not probe
+        assert Hydra.get_mode(None, config_name="train", overrides=[]) is None
+    assert Hydra.get_mode is probe
+    with _without_mode_probe(["trainer.epochs=3", "hydra.mode=MULTIRUN"]):
+        assert Hydra.get_mode is probe
+
+
+def test_a_start_stores_only_its_own_primary_schema():
+    script = (
+        "from hydra.core.config_store import ConfigStore\nfrom tailq import config\n"
+        "config.register('train')\nprint(sorted(ConfigStore.instance().list('schema')))\n"
+        "config.register('synth')\nprint(sorted(ConfigStore.instance().list('schema')))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True
+    ).stdout.splitlines()
+    first, then = (set(eval(line)) for line in out)  # noqa: S307 (our own printed list)
+    assert {"train.yaml", "data", "model"} <= first and "synth.yaml" not in first
+    assert then - first == {"synth.yaml"}

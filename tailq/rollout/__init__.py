@@ -7,8 +7,9 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from tailq.rollout.batched import simulate_batched
-    from tailq.rollout.dynamics import ACCEL_RANGE, SPEED_RANGE, Observation
+    from tailq.rollout.dynamics import Observation
     from tailq.rollout.highway import FollowingEnv, simulate_highway
+    from tailq.rollout.options import ACCEL_RANGE, SPEED_RANGE
     from tailq.rollout.policies import ConstantPolicy, IDMPolicy, QuantilePolicy, SampledPolicy
     from tailq.rollout.scenarios import Scenarios, held_out_scenarios
     from tailq.rollout.task import ENGINES, run
@@ -36,8 +37,8 @@ __all__ = [
 # config schemas, which read constants of its light modules (highway-env takes ~1.6 s)
 _HOMES = {
     "simulate_batched": "batched",
-    "ACCEL_RANGE": "dynamics",
-    "SPEED_RANGE": "dynamics",
+    "ACCEL_RANGE": "options",
+    "SPEED_RANGE": "options",
     "Observation": "dynamics",
     "FollowingEnv": "highway",
     "simulate_highway": "highway",

@@ -7,10 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from tailq.data.features import state_features
+from tailq.rollout.options import ACCEL_RANGE, SPEED_RANGE
 
 __all__ = [
-    "ACCEL_RANGE",
-    "SPEED_RANGE",
     "DHW_DEFINITIONS",
     "Observation",
     "limit_acceleration",
@@ -22,10 +21,6 @@ __all__ = [
     "observe",
 ]
 
-# Wide enough for highD's recorded tails (|a| < 10 m/s^2), unlike highway-env's (-5, 5) default.
-ACCEL_RANGE = (-15.0, 15.0)  # m/s^2
-# highD speeds reach ~70 m/s; highway-env's MAX_SPEED = 40 m/s would force braking above it.
-SPEED_RANGE = (0.0, 80.0)  # m/s
 DHW_DEFINITIONS = ("front_to_rear", "front_to_front")
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import typing
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -13,7 +13,7 @@ import numpy as np
 from tailq.data.features import DHW_MIN
 from tailq.errors import TailqError
 from tailq.rollout.dynamics import Observation
-from tailq.validate import positive, rule
+from tailq.rollout.options import IDMParams
 
 __all__ = [
     "VehicleUnderTest",
@@ -35,7 +35,7 @@ class VehicleUnderTest(Protocol):
     (leader rear minus own front, m) and that vehicle's speed (m/s); it returns (N,)
     accelerations in m/s^2. One instance drives every rollout at once, so it must be
     vectorised and stateless across rows (keep per-row state indexed by position if needed).
-    The engines clip the result to :data:`~tailq.rollout.dynamics.ACCEL_RANGE` and never let a
+    The engines clip the result to :data:`~tailq.rollout.options.ACCEL_RANGE` and never let a
     vehicle reverse. The constructor's keyword arguments come from ``rollout.ego_params``.
     """
 
@@ -66,17 +66,9 @@ def idm_acceleration(
     return a_max * (1.0 - (v / v0) ** delta - (s_star / gap) ** 2)
 
 
-@dataclass
-class IDM:
-    """The IDM as a vehicle under test, with Treiber et al.'s (2000) highway values; also the
-    schema of the ``rollout.idm`` config (every parameter > 0)."""
-
-    a_max: float = field(default=1.0, metadata=rule(positive))  # m/s^2
-    b: float = field(default=1.5, metadata=rule(positive))  # m/s^2, comfortable deceleration
-    time_headway: float = field(default=1.5, metadata=rule(positive))  # s
-    s0: float = field(default=2.0, metadata=rule(positive))  # m, jam distance
-    v0: float = field(default=33.3, metadata=rule(positive))  # m/s, desired speed (120 km/h)
-    delta: float = field(default=4.0, metadata=rule(positive))
+class IDM(IDMParams):
+    """The IDM as a vehicle under test, with Treiber et al.'s (2000) highway values (its
+    parameters, and so the ``rollout.idm`` config, are :class:`IDMParams`)."""
 
     def act(self, v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray) -> np.ndarray:
         return idm_acceleration(v, gap, v_lead, **vars(self))

@@ -10,14 +10,8 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 from tailq.data.features import FEATURE_SETS
-from tailq.rollout.dynamics import (
-    ACCEL_RANGE,
-    SPEED_RANGE,
-    limit_acceleration,
-    net_gap,
-    observe,
-    to_action,
-)
+from tailq.rollout.dynamics import limit_acceleration, net_gap, observe, to_action
+from tailq.rollout.options import ACCEL_RANGE, SPEED_RANGE
 from tailq.rollout.platoon import as_drivers, driver_groups, start_state
 from tailq.rollout.policies import Policy
 from tailq.rollout.scenarios import Scenarios

@@ -8,17 +8,41 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from tailq.models.options import VARIANTS
-from tailq.rollout.dynamics import ACCEL_RANGE
-from tailq.rollout.ego import IDM
 from tailq.validate import at_least, between, levels, one_of, positive, rule
 
-__all__ = ["LEADERS", "LeaderEventConfig", "RolloutSection"]
+__all__ = [
+    "ACCEL_RANGE",
+    "SPEED_RANGE",
+    "LEADERS",
+    "IDMParams",
+    "LeaderEventConfig",
+    "RolloutSection",
+]
+
+# Wide enough for highD's recorded tails (|a| < 10 m/s^2), unlike highway-env's (-5, 5) default.
+ACCEL_RANGE = (-15.0, 15.0)  # m/s^2
+# highD speeds reach ~70 m/s; highway-env's MAX_SPEED = 40 m/s would force braking above it.
+SPEED_RANGE = (0.0, 80.0)  # m/s
 
 LEADERS = ("log", "scripted")  # the head vehicle: replayed from the log, or scripted
 
 
 def _mapping(value: Any) -> str | None:
     return None if isinstance(value, DictConfig) else "must be {name: value, ...} or null"
+
+
+@dataclass
+class IDMParams:
+    """The IDM's parameters, Treiber et al.'s (2000) highway values: the schema of the
+    ``rollout.idm`` config (every parameter > 0), and the fields of
+    :class:`tailq.rollout.ego.IDM`."""
+
+    a_max: float = field(default=1.0, metadata=rule(positive))  # m/s^2
+    b: float = field(default=1.5, metadata=rule(positive))  # m/s^2, comfortable deceleration
+    time_headway: float = field(default=1.5, metadata=rule(positive))  # s
+    s0: float = field(default=2.0, metadata=rule(positive))  # m, jam distance
+    v0: float = field(default=33.3, metadata=rule(positive))  # m/s, desired speed (120 km/h)
+    delta: float = field(default=4.0, metadata=rule(positive))
 
 
 @dataclass
@@ -47,7 +71,7 @@ class RolloutSection:
     scenarios: int = field(default=50, metadata=rule(at_least(1)))
     seed: int = 0  # scenario draw and sampled levels
     baseline_idm: bool = True  # with policy=model, also roll out the IDM follower
-    idm: IDM = field(default_factory=IDM)  # Treiber et al. (2000) highway values
+    idm: IDMParams = field(default_factory=IDMParams)  # Treiber et al. (2000) highway values
     # DHW/acceleration figures for the first scenarios
     plot_scenarios: int = field(default=3, metadata=rule(at_least(0)))
     tag: str | None = None  # run directory tag; null = <model>-<policy>-<mode>
