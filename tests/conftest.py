@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -50,6 +51,27 @@ def run_cli(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedPr
             f"tailq {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
         )
     return proc
+
+
+def main_in_fresh_interpreter(
+    argv: list[str], modules: tuple[str, ...] = (), **env: str
+) -> tuple[int, dict[str, bool], str, str]:
+    """Run :func:`tailq.cli.main` on ``argv`` in a fresh interpreter (with ``env`` added to
+    the environment): its exit code, which of ``modules`` it imported, its stdout and stderr."""
+    script = (
+        "import json, sys\nfrom tailq.cli import main\ncode = main(sys.argv[1:])\n"
+        f"imported = {{m: m in sys.modules for m in {tuple(modules)!r}}}\n"
+        "print(json.dumps([code, imported]), file=sys.stderr)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, *argv],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent), **env},
+        timeout=300,
+    )
+    code, imported = json.loads(proc.stderr.strip().splitlines()[-1])
+    return code, imported, proc.stdout, proc.stderr
 
 
 def run_main(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:

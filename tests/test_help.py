@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 import subprocess
 import sys
 
 import pytest
+from conftest import main_in_fresh_interpreter
 
 from tailq import helpcache, plugins
 from tailq.cli import _without_mode_probe, main
@@ -204,19 +203,8 @@ def test_sample_filters_read_every_field_of_the_data_config():
 def _fresh(argv: list[str], **env: str) -> tuple[int, bool, str]:
     """``tailq <argv>`` in a fresh interpreter: its exit code, whether it imported Hydra,
     its stdout."""
-    script = (
-        "import json, sys\nfrom tailq.cli import main\ncode = main(sys.argv[1:])\n"
-        "print(json.dumps([code, 'hydra' in sys.modules]), file=sys.stderr)\n"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", script, *argv],
-        capture_output=True,
-        text=True,
-        env={**os.environ, **env},
-        check=False,
-    )
-    code, hydra = json.loads(proc.stderr.strip().splitlines()[-1])
-    return code, hydra, proc.stdout
+    code, imported, out, _ = main_in_fresh_interpreter(argv, ("hydra",), **env)
+    return code, imported["hydra"], out
 
 
 def test_a_help_rendered_once_is_read_from_the_cache_without_hydra(tmp_path):

@@ -11,8 +11,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import main_in_fresh_interpreter
 
 import tailq
+from tailq import helpcache
 
 PACKAGE = Path(tailq.__file__).resolve().parent
 
@@ -133,26 +135,6 @@ def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
 HEAVY = ("torch", "highway_env", "matplotlib", "pandas", "pyarrow")  # none needed to compose
 
 
-def _heavy_after(argv: list[str]) -> tuple[int, dict[str, bool], str]:
-    """Run ``tailq <argv>`` in a fresh interpreter: its exit code, which heavy packages it
-    imported, its stderr."""
-    script = (
-        "import json, sys\nfrom tailq.cli import main\ncode = main(sys.argv[1:])\n"
-        "heavy = {m: m in sys.modules for m in"
-        f" {HEAVY}}}\n"
-        "print(json.dumps([code, heavy]), file=sys.stderr)\n"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", script, *argv],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "PYTHONPATH": str(PACKAGE.parent)},
-        timeout=300,
-    )
-    code, heavy = json.loads(out.stderr.strip().splitlines()[-1])
-    return code, heavy, out.stderr
-
-
 @pytest.mark.parametrize(
     "argv",
     [
@@ -168,7 +150,9 @@ def _heavy_after(argv: list[str]) -> tuple[int, dict[str, bool], str]:
     ids=" ".join,
 )
 def test_help_and_config_errors_import_no_heavy_package(argv):
-    code, heavy, err = _heavy_after(argv)
+    # the help rendered, not read from the cache
+    no_cache = {helpcache.ENV: "/dev/null/tailq-cache"}
+    code, heavy, _, err = main_in_fresh_interpreter(argv, HEAVY, **no_cache)
     assert code == (0 if "--help" in argv else 2), err
     assert heavy == dict.fromkeys(HEAVY, False)
 
