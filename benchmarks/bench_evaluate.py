@@ -18,6 +18,7 @@ import torch
 from tailq.data.dataset import SCHEMA_VERSION, file_digest
 from tailq.data.features import ACTION_SETS, FEATURE_SETS
 from tailq.evaluation.evaluate import evaluate_methods
+from tailq.evaluation.options import BootstrapConfig
 from tailq.evaluation.plan import Method, Settings
 from tailq.models import MODELS, Normalizer, build_model
 
@@ -132,7 +133,9 @@ def main() -> None:
                 m.model.to(args.device)
             kinds = ",".join(sorted({m.model.kind for m in methods}))
             for grid in (0, 99):
-                settings = Settings(crps_grid=grid, bootstrap_n=200, device=args.device)
+                settings = Settings(
+                    crps_grid=grid, bootstrap=BootstrapConfig(n=200), device=args.device
+                )
                 times = []
                 for _ in range(args.repeats):
                     start = time.perf_counter()

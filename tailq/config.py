@@ -23,14 +23,14 @@ from tailq.data.synthetic.params import (
     SIM_DEFAULTS,
 )
 from tailq.evaluation.figure_formats import check_figures, figures_default
-from tailq.evaluation.options import BootstrapConfig, Settings, interval_pairs, settings_default
+from tailq.evaluation.options import Settings
 from tailq.models.catalog import model_specs, transformer_specs
 from tailq.models.options import (
     NOT_HPARAMS,
-    PAPER_LEVELS,
     VARIANTS,
     CalibrateConfig,
     CouplingConfig,
+    QuantilesConfig,
     TailConfig,
     coupling_schema,
     hparams_schema,
@@ -38,16 +38,8 @@ from tailq.models.options import (
 )
 from tailq.risk.options import RiskSection
 from tailq.rollout.options import RolloutSection
-from tailq.validate import (
-    at_least,
-    between,
-    fractions,
-    levels,
-    one_of,
-    positive,
-    rule,
-    writable_dir,
-)
+from tailq.runs import PathsConfig
+from tailq.validate import at_least, between, fractions, levels, one_of, positive, rule
 
 __all__ = ["CONF_DIR", "NOT_HPARAMS", "hparams_schema", "register", "compose"]
 
@@ -56,13 +48,6 @@ CONF_DIR = Path(__file__).resolve().parent / "conf"  # shipped inside the packag
 # Each default lives in exactly one place: the dataclasses below, or the Python object they
 # read it from (SampleFilters, Settings, IDM, the generator's parameter tables, a
 # model's constructor). The YAML files under conf/ only pick options and presets.
-
-
-@dataclass
-class PathsConfig:
-    root: str = field(default="outputs", metadata=rule(writable_dir))  # <root>/<sub>/<run>
-    prepared: str = "${paths.root}/prepared"  # one directory per content fingerprint
-    cache: str = "${paths.root}/cache"  # generated known-truth recordings
 
 
 @dataclass
@@ -91,12 +76,6 @@ class OversampleConfig:
     bins: int = field(default=10, metadata=rule(at_least(1)))  # quantile bins per feature
     max_weight: float = field(default=10.0, metadata=rule(at_least(1)))  # repeats of a row, max
     seed: int = 0
-
-
-@dataclass
-class QuantilesConfig:
-    name: str = MISSING
-    levels: list[float] = field(default_factory=lambda: list(PAPER_LEVELS), metadata=rule(levels))
 
 
 @dataclass
@@ -200,44 +179,13 @@ class TrainConfig(PrepareConfig):
 
 
 @dataclass
-class _ScoringConfig:
-    """How evaluate and report score runs (:class:`tailq.evaluation.plan.Settings`)."""
-
-    paths: PathsConfig = field(default_factory=PathsConfig)
-    dataset: str | None = None  # score on this prepared dataset instead of each run's own
-    subset: str = field(default=Settings.subset, metadata=rule(one_of("train", "val", "test")))
-    baseline: str | None = None  # a run dir or display name: differences are vs it
-    quantiles: QuantilesConfig = field(default_factory=QuantilesConfig)  # the levels preset
-    # the levels scored (default: the quantiles preset's)
-    levels: list[float] = field(
-        default_factory=lambda: settings_default("levels"), metadata=rule(levels)
-    )
-    intervals: dict[str, list[float]] = field(  # central intervals from these quantile pairs
-        default_factory=lambda: {k: list(v) for k, v in settings_default("intervals").items()},
-        metadata=rule(interval_pairs),
-    )
-    # midpoint levels of the CRPS estimate; 0 disables it
-    crps_grid: int = field(default=Settings.crps_grid, metadata=rule(at_least(0)))
-    bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
-    # test rows per model call: bounds memory
-    batch_rows: int = field(default=Settings.batch_rows, metadata=rule(at_least(1)))
-    device: str = "cpu"  # auto | cpu | cuda | cuda:N | mps
-    # torch intra-op threads: a model call on a few rows is ~40x slower with torch's default
-    # (one per core) than with one; more help large batches on idle cores
-    threads: int = field(default=1, metadata=rule(at_least(1)))
-    # false: none; {formats: [png, pdf, svg]}: each figure in these formats
-    figures: Any = field(default_factory=figures_default, metadata=rule(check_figures))
-    progress: bool = True
-
-
-@dataclass
-class EvaluateConfig(_ScoringConfig):
+class EvaluateConfig(Settings):
     run: Any = MISSING  # a training run dir, a list [a,b], or a sweep dir holding run dirs
     tag: str = "eval"  # evaluation dir: <paths.root>/evaluate/<stamp>-<tag>-<k>
 
 
 @dataclass
-class ReportConfig(_ScoringConfig):
+class ReportConfig(Settings):
     runs: Any = MISSING  # eval dirs (metrics.json), training run dirs or sweep dirs: [a,b]
     rollouts: list[str] = field(default_factory=list)  # rollout outputs whose figures to include
     notes: str | None = None  # a markdown file ending the README (e.g. commands, wall times)

@@ -17,10 +17,14 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tailq.validate import rule, writable_dir
+
 __all__ = [
+    "PathsConfig",
     "is_run",
     "read_summary",
     "new_run_dir",
@@ -49,6 +53,15 @@ __all__ = [
 _HOST = "".join(c if c.isalnum() else "_" for c in socket.gethostname())[:40] or "host"
 # .<name>.<host>.<pid>.<random>.tmp: a temp whose writer has died is known by its pid
 _TEMP = re.compile(r"^\..+\.(?P<host>[A-Za-z0-9_]+)\.(?P<pid>\d+)\.[^.]+\.tmp$")
+
+
+@dataclass
+class PathsConfig:
+    """The ``paths`` section of every subcommand's config: where runs, datasets and caches go."""
+
+    root: str = field(default="outputs", metadata=rule(writable_dir))  # <root>/<sub>/<run>
+    prepared: str = "${paths.root}/prepared"  # one directory per content fingerprint
+    cache: str = "${paths.root}/cache"  # generated known-truth recordings
 
 
 def _temp_path(directory: Path, name: str) -> Path:

@@ -19,6 +19,7 @@ import tailq
 from tailq.data.dataset import load_prepared
 from tailq.errors import TailqError
 from tailq.evaluation.evaluate import evaluate_methods
+from tailq.evaluation.options import BootstrapConfig
 from tailq.evaluation.plan import Settings
 from tailq.evaluation.sources import load_methods
 from tailq.models import Normalizer, build_model, save_model
@@ -201,7 +202,9 @@ def test_2d_shapes_columns_and_conditioning(runs):
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_variants_are_what_evaluate_scores(runs, kind, tmp_path):
     levels = [0.001, 0.01, 0.5, 0.99, 0.999]
-    metrics = evaluate_methods(load_methods([runs[kind]]), Settings(levels=levels, bootstrap_n=0))
+    metrics = evaluate_methods(
+        load_methods([runs[kind]]), Settings(levels=levels, bootstrap=BootstrapConfig(n=0))
+    )
     by_variant = {m["variant"]: m for m in metrics["methods"]}
     test = pd.read_parquet(
         Path(json.loads((runs[kind] / "summary.json").read_text())["dataset"]) / "test.parquet"

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import fields
 from importlib.metadata import version
 from pathlib import Path
 
@@ -143,8 +144,10 @@ def test_defaults_come_from_the_objects_that_use_them():
     from tailq.data.synthetic.traffic import SIM_DEFAULTS
     from tailq.evaluation.plan import Settings
     from tailq.models.base import PAPER_LEVELS
+    from tailq.models.options import QuantilesConfig
     from tailq.rollout.ego import IDM, IDM_DEFAULTS
     from tailq.rollout.policies import IDMPolicy
+    from tailq.runs import PathsConfig
 
     data = compose("prepare", []).data
     assert SampleFilters.from_config(data) == SampleFilters()
@@ -153,7 +156,15 @@ def test_defaults_come_from_the_objects_that_use_them():
             SampleFilters()
         )
     evaluate = compose("evaluate", ["run=x"])
-    assert Settings.from_config(evaluate) == Settings(progress=True)
+    settings = Settings.from_config(evaluate)  # the typed config itself, a Settings
+    assert isinstance(settings, Settings) and (settings.run, settings.tag) == ("x", "eval")
+    resolved = PathsConfig(prepared="outputs/prepared", cache="outputs/cache")
+    assert Settings(**{f.name: getattr(settings, f.name) for f in fields(Settings)}) == Settings(
+        paths=resolved, quantiles=QuantilesConfig(name="paper")
+    )
+    unsorted = compose("evaluate", ["run=x", "levels=[0.9,0.1]", "device=auto"])
+    assert Settings.from_config(unsorted).levels == [0.1, 0.9]
+    assert Settings.from_config(unsorted).device == ("cuda" if torch.cuda.is_available() else "cpu")
     assert list(compose("train", []).quantiles.levels) == list(PAPER_LEVELS)
     assert list(evaluate.levels) == list(PAPER_LEVELS)
     idm = compose("rollout", ["run=x"]).rollout.idm

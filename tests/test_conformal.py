@@ -19,6 +19,7 @@ from test_evaluate import GaussianModel, GaussianOracle, _prepared, _truth, make
 from tailq import train as train_module
 from tailq.data.dataset import SPLIT_FILES, file_digest
 from tailq.errors import TailqError
+from tailq.evaluation.options import BootstrapConfig
 from tailq.evaluation.plan import Method, Settings
 from tailq.evaluation.scoring import score_dataset
 from tailq.models.conformal import conformal_shift, fit_calibration
@@ -188,7 +189,9 @@ def test_every_metric_leaves_the_override_rows_out(tmp_path: Path):
     s, a = clean[[f["name"] for f in manifest["features"]]].to_numpy(), clean["a_lon"].to_numpy()
     mu, sigma = (x[:, 0] for x in _truth(s))
     levels = [0.01, 0.5, 0.99]
-    settings = Settings(levels=levels, bootstrap_n=0, crps_grid=0, intervals={}, batch_rows=333)
+    settings = Settings(
+        levels=levels, bootstrap=BootstrapConfig(n=0), crps_grid=0, intervals={}, batch_rows=333
+    )
     for oracle in (GaussianOracle(), None):
         (entry,), oracle_entry, _ = score_dataset(
             _prepared(path), [Method("exact", GaussianModel())], settings, oracle

@@ -21,6 +21,7 @@ from tailq.data.features import ACTION_SETS, FEATURE_SETS
 from tailq.errors import TailqError
 from tailq.evaluation import tables
 from tailq.evaluation.evaluate import evaluate_methods
+from tailq.evaluation.options import BootstrapConfig
 from tailq.evaluation.plan import Method, Settings
 from tailq.evaluation.scoring import score_dataset
 from tailq.evaluation.sources import find_runs, load_methods
@@ -147,7 +148,7 @@ def test_oracle_as_model_has_ratio_one_and_misspecified_above(tmp_path):
         Method("wide", GaussianModel(1.4)),
         Method("shifted", GaussianModel(shift=0.1)),
     ]
-    settings = Settings(bootstrap_n=50, crps_grid=19, batch_rows=3000)
+    settings = Settings(bootstrap=BootstrapConfig(n=50), crps_grid=19, batch_rows=3000)
     entries, oracle, diffs = score_dataset(prepared, methods, settings, GaussianOracle())
     exact, wide, shifted = entries
     for key, ratio in exact["oracle_ratio"].items():
@@ -177,8 +178,12 @@ def test_oracle_as_model_has_ratio_one_and_misspecified_above(tmp_path):
 def test_streaming_is_batch_size_invariant(tmp_path):
     prepared = _prepared(make_prepared(tmp_path, feature_set="2d", vehicles=30, rows=11))
     methods = [Method("m", GaussianModel(1.2, d=2))]
-    one = score_dataset(prepared, methods, Settings(batch_rows=7, bootstrap_n=20), None)[0][0]
-    big = score_dataset(prepared, methods, Settings(batch_rows=10_000, bootstrap_n=20), None)[0][0]
+    one = score_dataset(
+        prepared, methods, Settings(batch_rows=7, bootstrap=BootstrapConfig(n=20)), None
+    )[0][0]
+    big = score_dataset(
+        prepared, methods, Settings(batch_rows=10_000, bootstrap=BootstrapConfig(n=20)), None
+    )[0][0]
     assert one["vehicles"] == big["vehicles"] == 30
     for key in one["pinball"]:
         assert one["pinball"][key]["value"] == pytest.approx(big["pinball"][key]["value"])
@@ -192,7 +197,9 @@ def test_streaming_is_batch_size_invariant(tmp_path):
 def test_fixed_level_model_is_scored_at_its_levels_only(tmp_path):
     prepared = _prepared(make_prepared(tmp_path))
     methods = [Method("QR", FixedLevels([0.05, 0.5, 0.95])), Method("any", GaussianModel())]
-    entries, _, diffs = score_dataset(prepared, methods, Settings(bootstrap_n=10), None)
+    entries, _, diffs = score_dataset(
+        prepared, methods, Settings(bootstrap=BootstrapConfig(n=10)), None
+    )
     qr = entries[0]
     assert qr["levels"] == [0.05, 0.5, 0.95] and set(qr["pinball"]) == {"0.05", "0.5", "0.95"}
     assert qr["crps"] is None and "only its trained levels" in qr["note"]
@@ -372,8 +379,10 @@ def test_other_dataset_must_have_the_same_features(tmp_path):
     other = make_prepared(tmp_path, feature_set="2d", vehicles=3, rows=3)
     methods = load_methods([run])
     with pytest.raises(TailqError, match="trained on features"):
-        evaluate_methods(methods, Settings(bootstrap_n=0), dataset=other)
-    metrics = evaluate_methods(methods, Settings(bootstrap_n=0, crps_grid=0), dataset=data)
+        evaluate_methods(methods, Settings(bootstrap=BootstrapConfig(n=0)), dataset=other)
+    metrics = evaluate_methods(
+        methods, Settings(bootstrap=BootstrapConfig(n=0), crps_grid=0), dataset=data
+    )
     assert metrics["methods"][0]["crps"] is None
     assert metrics["methods"][0]["pinball"]["0.5"]["ci"] == [None, None]
 
@@ -407,7 +416,9 @@ class LonConditioned(torch.nn.Module):
 def test_lateral_is_scored_conditional_on_the_true_longitudinal_action(tmp_path):
     path = make_prepared(tmp_path, feature_set="2d", vehicles=40, rows=25)
     prepared = _prepared(path)
-    settings = Settings(bootstrap_n=0, crps_grid=9, batch_rows=333)  # several batches
+    settings = Settings(
+        bootstrap=BootstrapConfig(n=0), crps_grid=9, batch_rows=333
+    )  # several batches
     (entry,), _, _ = score_dataset(prepared, [Method("cond", LonConditioned())], settings, None)
     test = pd.read_parquet(path / "test.parquet")
     lon, lat = test["a_lon"].to_numpy(), test["a_lat"].to_numpy()
@@ -451,7 +462,7 @@ class CrossesOnKnownRows(torch.nn.Module):
 
 def test_crossing_rate_counts_rows_crossing_in_any_dimension(tmp_path):
     path = make_prepared(tmp_path, feature_set="2d", vehicles=40, rows=25)
-    settings = Settings(bootstrap_n=0, crps_grid=9, batch_rows=256)
+    settings = Settings(bootstrap=BootstrapConfig(n=0), crps_grid=9, batch_rows=256)
     methods = [Method("crossing", CrossesOnKnownRows()), Method("exact", GaussianModel(d=2))]
     (crossing, exact), _, _ = score_dataset(_prepared(path), methods, settings, None)
     test = pd.read_parquet(path / "test.parquet")

@@ -24,6 +24,7 @@ from tailq.evaluation.exceedance import (
     ks_exponential,
     qq_points,
 )
+from tailq.evaluation.options import BootstrapConfig
 from tailq.evaluation.plan import Method, Settings
 from tailq.evaluation.scoring import score_dataset
 from tailq.evaluation.sums import VehicleBlocks
@@ -94,7 +95,9 @@ def _by_hand(prepared, model, levels):
 def test_exceedances_count_the_rows_and_flag_a_miscalibrated_model_only(tmp_path):
     prepared = _prepared(make_prepared(tmp_path, vehicles=400, rows=50, seed=3, override_every=9))
     methods = [Method("exact", GaussianModel()), Method("narrow", GaussianModel(0.8))]
-    entries, _, _ = score_dataset(prepared, methods, Settings(bootstrap_n=20), None)
+    entries, _, _ = score_dataset(
+        prepared, methods, Settings(bootstrap=BootstrapConfig(n=20)), None
+    )
     exact, narrow = (e["exceedance"] for e in entries)
     levels = sorted([*Settings().levels, *EXTREME_LEVELS])
     assert exact["levels"] == levels and exact["rows"] == entries[0]["rows"]
@@ -128,7 +131,7 @@ def test_the_oracle_is_checked_as_the_methods_are(tmp_path):
     prepared = _prepared(make_prepared(tmp_path, vehicles=50, rows=20, seed=1))
     methods = [Method("exact", GaussianModel())]
     (entry,), oracle, _ = score_dataset(
-        prepared, methods, Settings(bootstrap_n=0), GaussianOracle()
+        prepared, methods, Settings(bootstrap=BootstrapConfig(n=0)), GaussianOracle()
     )
     # the same law, the same rows: the same counts at the configured levels
     assert oracle["exceedance"]["levels"] == Settings().levels
@@ -145,7 +148,10 @@ def test_a_model_with_fixed_levels_is_checked_at_those_only(tmp_path):
 
     prepared = _prepared(make_prepared(tmp_path, vehicles=10, rows=10))
     (entry,), _, _ = score_dataset(
-        prepared, [Method("QR", FixedLevels([0.01, 0.5, 0.99]))], Settings(bootstrap_n=0), None
+        prepared,
+        [Method("QR", FixedLevels([0.01, 0.5, 0.99]))],
+        Settings(bootstrap=BootstrapConfig(n=0)),
+        None,
     )
     assert entry["exceedance"]["levels"] == [0.01, 0.5, 0.99]
 

@@ -21,6 +21,7 @@ from tailq.data.synthetic.model import (
     oracle_quantile_lon,
     sample_lon,
 )
+from tailq.evaluation.options import BootstrapConfig
 from tailq.evaluation.plan import Method, Settings
 from tailq.evaluation.scoring import score_dataset
 
@@ -136,7 +137,10 @@ def test_quantile_error_is_the_mean_distance_to_the_exact_quantile(
         Method("wide", GaussianModel(1.4, d=len(prepared.action_names))),
     ]
     entries, _, _ = score_dataset(
-        prepared, methods, Settings(levels=levels, bootstrap_n=30, crps_grid=0), GaussianOracle()
+        prepared,
+        methods,
+        Settings(levels=levels, bootstrap=BootstrapConfig(n=30), crps_grid=0),
+        GaussianOracle(),
     )
     exact, shifted, wide = entries
     test = prepared.frame("test")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -88,10 +89,7 @@ def evaluate_methods(
         "intervals": {k: list(v) for k, v in settings.intervals.items()},
         "crps_grid": settings.crps_grid,
         "bootstrap": {
-            "n": settings.bootstrap_n,
-            "ci": settings.bootstrap_ci,
-            "seed": settings.bootstrap_seed,
-            "method": settings.bootstrap_method,
+            **dataclasses.asdict(settings.bootstrap),
             "unit": "vehicle (recording_id, vehicle_id)",
         },
         "units": "m/s^2",

@@ -2,78 +2,31 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from tailq.models.options import PAPER_LEVELS
+from tailq.evaluation.figure_formats import check_figures, figures_default
+from tailq.models.options import PAPER_LEVELS, QuantilesConfig
+from tailq.runs import PathsConfig
 from tailq.validate import at_least, between, levels, one_of, rule
 
-__all__ = ["Settings", "BootstrapConfig", "interval_pairs", "settings_default"]
-
-
-@dataclass
-class Settings:
-    """What to compute; the defaults of ``tailq evaluate`` (:mod:`tailq.config`).
-
-    Example:
-        >>> Settings().intervals["90%"], Settings().crps_grid
-        ((0.05, 0.95), 99)
-    """
-
-    levels: list[float] = field(default_factory=lambda: list(PAPER_LEVELS))
-    intervals: dict[str, tuple[float, float]] = field(
-        default_factory=lambda: {"98%": (0.01, 0.99), "90%": (0.05, 0.95), "50%": (0.25, 0.75)}
-    )
-    crps_grid: int = 99
-    subset: str = "test"
-    batch_rows: int = 32_768
-    device: str = "cpu"
-    bootstrap_n: int = 200
-    bootstrap_ci: float = 0.95
-    bootstrap_seed: int = 0
-    bootstrap_method: str = "multinomial"
-    baseline: str | None = None
-    progress: bool = False
-
-    @classmethod
-    def from_config(cls, cfg: DictConfig) -> Settings:
-        """The settings of an ``evaluate`` or ``report`` config (range-checked by
-        :func:`tailq.validate.check` at the CLI)."""
-        from tailq.device import resolve_device  # torch: only when a task starts
-
-        return cls(
-            levels=sorted(float(x) for x in cfg.levels),
-            intervals={str(k): (float(v[0]), float(v[1])) for k, v in cfg.intervals.items()},
-            crps_grid=int(cfg.crps_grid),
-            subset=str(cfg.subset),
-            batch_rows=int(cfg.batch_rows),
-            device=str(resolve_device(cfg.device)),
-            bootstrap_n=int(cfg.bootstrap.n),
-            bootstrap_ci=float(cfg.bootstrap.ci),
-            bootstrap_seed=int(cfg.bootstrap.seed),
-            bootstrap_method=str(cfg.bootstrap.method),
-            baseline=None if cfg.baseline is None else str(cfg.baseline),
-            progress=bool(cfg.progress),
-        )
+__all__ = ["Settings", "BootstrapConfig", "interval_pairs"]
 
 
 @dataclass
 class BootstrapConfig:
     # resamples of vehicles; 0 disables the CIs
-    n: int = field(default=Settings.bootstrap_n, metadata=rule(at_least(0)))
+    n: int = field(default=200, metadata=rule(at_least(0)))
     ci: float = field(
-        default=Settings.bootstrap_ci,
+        default=0.95,
         metadata=rule(  # percentile interval level
             between(0, 1, open_lo=True, open_hi=True)
         ),
     )
-    seed: int = Settings.bootstrap_seed
-    method: str = field(
-        default=Settings.bootstrap_method, metadata=rule(one_of("multinomial", "poisson"))
-    )
+    seed: int = 0
+    method: str = field(default="multinomial", metadata=rule(one_of("multinomial", "poisson")))
 
 
 def interval_pairs(value: Any) -> str | None:
@@ -83,5 +36,48 @@ def interval_pairs(value: Any) -> str | None:
     return None
 
 
-def settings_default(name: str) -> Any:
-    return {f.name: f for f in dataclasses.fields(Settings)}[name].default_factory()
+@dataclass
+class Settings:
+    """How evaluate and report score runs: the schema of the keys they share (the base of
+    ``EvaluateConfig`` and ``ReportConfig`` in :mod:`tailq.config`), and, built by
+    :meth:`from_config`, what the scoring code reads.
+
+    Example:
+        >>> Settings().intervals["90%"], Settings().crps_grid, Settings().bootstrap.n
+        ([0.05, 0.95], 99, 200)
+    """
+
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    dataset: str | None = None  # score on this prepared dataset instead of each run's own
+    subset: str = field(default="test", metadata=rule(one_of("train", "val", "test")))
+    baseline: str | None = None  # a run dir or display name: differences are vs it
+    quantiles: QuantilesConfig = field(default_factory=QuantilesConfig)  # the levels preset
+    # the levels scored (default: the quantiles preset's)
+    levels: list[float] = field(default_factory=lambda: list(PAPER_LEVELS), metadata=rule(levels))
+    intervals: dict[str, list[float]] = field(  # central intervals from these quantile pairs
+        default_factory=lambda: {"98%": [0.01, 0.99], "90%": [0.05, 0.95], "50%": [0.25, 0.75]},
+        metadata=rule(interval_pairs),
+    )
+    # midpoint levels of the CRPS estimate; 0 disables it
+    crps_grid: int = field(default=99, metadata=rule(at_least(0)))
+    bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
+    # test rows per model call: bounds memory
+    batch_rows: int = field(default=32_768, metadata=rule(at_least(1)))
+    device: str = "cpu"  # auto | cpu | cuda | cuda:N | mps
+    # torch intra-op threads: a model call on a few rows is ~40x slower with torch's default
+    # (one per core) than with one; more help large batches on idle cores
+    threads: int = field(default=1, metadata=rule(at_least(1)))
+    # false: none; {formats: [png, pdf, svg]}: each figure in these formats
+    figures: Any = field(default_factory=figures_default, metadata=rule(check_figures))
+    progress: bool = True
+
+    @classmethod
+    def from_config(cls, cfg: DictConfig) -> Settings:
+        """The typed object of an ``evaluate`` or ``report`` config (range-checked by
+        :func:`tailq.validate.check` at the CLI), its levels sorted and its device resolved."""
+        from tailq.device import resolve_device  # torch: only when a task starts
+
+        settings = OmegaConf.to_object(cfg)
+        settings.levels = sorted(settings.levels)
+        settings.device = str(resolve_device(settings.device))
+        return settings

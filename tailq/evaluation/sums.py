@@ -69,9 +69,10 @@ class BootstrapColumns:
     together: all share the same vehicle weights, so their CIs are jointly consistent.
 
     Example:
+        >>> from tailq.evaluation.options import BootstrapConfig
         >>> boot, out = BootstrapColumns(), {}
         >>> boot.add(np.array([1.0, 3.0]), np.array([1.0, 1.0]), out, "0.5")
-        >>> boot.run(Settings(bootstrap_n=0), np.arange(2))
+        >>> boot.run(Settings(bootstrap=BootstrapConfig(n=0)), np.arange(2))
         >>> out["0.5"]["value"]
         2.0
     """
@@ -101,10 +102,10 @@ class BootstrapColumns:
         est, lo, hi = bootstrap_ratio(
             num,
             den,
-            settings.bootstrap_n,
-            settings.bootstrap_ci,
-            settings.bootstrap_seed,
-            settings.bootstrap_method,
+            settings.bootstrap.n,
+            settings.bootstrap.ci,
+            settings.bootstrap.seed,
+            settings.bootstrap.method,
         )
         for k, (_, _, put) in enumerate(self.cols):
             put(float(est[k]), float(lo[k]), float(hi[k]))

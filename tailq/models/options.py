@@ -10,12 +10,13 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from tailq.models.catalog import Spec, class_spec, transformer_specs
-from tailq.validate import at_least, between, one_of, rule
+from tailq.validate import at_least, between, levels, one_of, rule
 
 __all__ = [
     "PAPER_LEVELS",
     "VARIANTS",
     "TAILS",
+    "QuantilesConfig",
     "CouplingConfig",
     "TailConfig",
     "CalibrateConfig",
@@ -34,6 +35,12 @@ VARIANTS: dict[str, tuple[str, str]] = {
     "conformal": ("calibration", "conformal"),  # calibrate=conformal
 }
 TAILS = ("none", "ttf")  # the option coupling.tails (tailq/models/ttf.py)
+
+
+@dataclass
+class QuantilesConfig:
+    name: str = MISSING
+    levels: list[float] = field(default_factory=lambda: list(PAPER_LEVELS), metadata=rule(levels))
 
 
 @dataclass
