@@ -10,53 +10,35 @@ from omegaconf import MISSING, DictConfig
 
 from tailq.validate import at_least, positive, rule
 
-__all__ = ["SampleFilters", "FiltersConfig", "FilesConfig"]
-
-
-@dataclass(frozen=True)
-class SampleFilters:
-    """Which following rows become samples: the defaults of every ``data`` config option."""
-
-    classes: tuple[str, ...] = ("Car", "Truck")
-    min_follow_s: float = 2.0  # s
-    thw_min: float = 0.0  # s
-    thw_max: float = 10.0  # s
-    lane_change_margin_s: float = 1.0  # s
-    stride: int = 5  # frames
-    action_offset: int = 0  # frames
-    # Rows where the known-truth generator overrode its own model (collision avoidance, lane
-    # keeping, scripted lane changes) are artefacts of the generator, outside the law its oracle
-    # describes: kept out of train and val (the test split keeps them, and the oracle ratio
-    # skips them). Real data carries no such flags, so this changes nothing there.
-    drop_overrides: bool = True
-
-    @classmethod
-    def from_config(cls, cfg) -> SampleFilters:
-        """Build from a ``data`` config node (extra keys are ignored), each field converted
-        to its default's type (the config's list of classes to a tuple)."""
-        return cls(**{f.name: type(f.default)(cfg[f.name]) for f in dataclasses.fields(cls)})
-
-
-_FILTER_DEFAULTS = {f.name: f.default for f in dataclasses.fields(SampleFilters)}
-
-
-def _bounded(name: str, check: Any) -> Any:
-    """A filter field: its default from :class:`SampleFilters`, its range rule from here."""
-    return field(default=_FILTER_DEFAULTS[name], metadata=rule(check))
+__all__ = ["SampleFilters", "FilesConfig"]
 
 
 @dataclass
-class FiltersConfig:
-    """Sample extraction shared by every data source (see :class:`SampleFilters`)."""
+class SampleFilters:
+    """Which following rows become samples: the schema every ``data`` option starts from (the
+    base of :class:`FilesConfig` and of the known-truth source's), and, built by
+    :meth:`from_config`, what the sample extraction reads.
 
-    classes: list[str] = field(default_factory=lambda: list(_FILTER_DEFAULTS["classes"]))
-    min_follow_s: float = _bounded("min_follow_s", at_least(0))  # s
-    thw_min: float = _bounded("thw_min", at_least(0))  # s
-    thw_max: float = _bounded("thw_max", positive)  # s
-    lane_change_margin_s: float = _bounded("lane_change_margin_s", at_least(0))  # s
-    stride: int = _bounded("stride", at_least(1))  # frames
-    action_offset: int = _bounded("action_offset", at_least(0))  # frames
-    drop_overrides: bool = _FILTER_DEFAULTS["drop_overrides"]  # known-truth: train/val only
+    ``drop_overrides``: rows where the known-truth generator overrode its own model (collision
+    avoidance, lane keeping, scripted lane changes) are artefacts of the generator, outside the
+    law its oracle describes: kept out of train and val (the test split keeps them, and the
+    oracle ratio skips them). Real data carries no such flags, so this changes nothing there.
+    """
+
+    classes: tuple[str, ...] = ("Car", "Truck")
+    min_follow_s: float = field(default=2.0, metadata=rule(at_least(0)))  # s
+    thw_min: float = field(default=0.0, metadata=rule(at_least(0)))  # s
+    thw_max: float = field(default=10.0, metadata=rule(positive))  # s
+    lane_change_margin_s: float = field(default=1.0, metadata=rule(at_least(0)))  # s
+    stride: int = field(default=5, metadata=rule(at_least(1)))  # frames
+    action_offset: int = field(default=0, metadata=rule(at_least(0)))  # frames
+    drop_overrides: bool = True  # known-truth: train/val only
+
+    @classmethod
+    def from_config(cls, cfg) -> SampleFilters:
+        """The filters of a ``data`` config node (its other keys are ignored), each field
+        converted to its default's type (the config's list of classes to a tuple)."""
+        return cls(**{f.name: type(f.default)(cfg[f.name]) for f in dataclasses.fields(cls)})
 
     @staticmethod
     def cross_check(node: DictConfig) -> list[tuple[str, str]]:
@@ -74,7 +56,7 @@ def _recording_ids(value: Any) -> str | None:
 
 
 @dataclass
-class FilesConfig(FiltersConfig):
+class FilesConfig(SampleFilters):
     """A directory of recordings in one format (``kind``): the base of every format's schema."""
 
     kind: str = MISSING  # the format's name

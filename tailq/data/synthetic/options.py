@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from tailq.data.options import FiltersConfig
+from tailq.data.options import SampleFilters
 from tailq.data.synthetic.writers import writer_names
 from tailq.validate import at_least, between, one_of, positive, rule
 
@@ -19,7 +19,7 @@ def generated_format(value: Any) -> str | None:
 
 
 @dataclass
-class SyntheticDataConfig(FiltersConfig):
+class SyntheticDataConfig(SampleFilters):
     """Known-truth recordings generated into the cache, in any format with a writer."""
 
     kind: str = "synthetic"
