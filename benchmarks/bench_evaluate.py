@@ -134,7 +134,10 @@ def main() -> None:
             kinds = ",".join(sorted({m.model.kind for m in methods}))
             for grid in (0, 99):
                 settings = Settings(
-                    crps_grid=grid, bootstrap=BootstrapConfig(n=200), device=args.device
+                    crps_grid=grid,
+                    bootstrap=BootstrapConfig(n=200),
+                    device=args.device,
+                    progress=False,
                 )
                 times = []
                 for _ in range(args.repeats):

@@ -45,9 +45,10 @@ __all__ = ["CONF_DIR", "NOT_HPARAMS", "hparams_schema", "register", "compose"]
 
 CONF_DIR = Path(__file__).resolve().parent / "conf"  # shipped inside the package
 
-# Each default lives in exactly one place: the dataclasses below, or the Python object they
-# read it from (SampleFilters, Settings, IDM, the generator's parameter tables, a
-# model's constructor). The YAML files under conf/ only pick options and presets.
+# Each field list and default lives in exactly one place: the dataclasses below and beside
+# their owners (Settings, SampleFilters and IDM are the schemas themselves, not copies of
+# them), or the Python object they read it from (the generator's parameter tables, a model's
+# constructor). The YAML files under conf/ only pick options and presets.
 
 
 @dataclass
