@@ -64,7 +64,12 @@ def make_dataset(root: Path, rows: int, feature_set: str = "1d", vehicles: int =
     frame["override"] = False
     path = root / "prepared"
     path.mkdir()
-    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), path / "test.parquet")
+    # load_prepared wants every split; the metric pipeline reads only the test split
+    splits = {"train": frame.head(100), "val": frame.head(100), "test": frame}
+    for split, rows_of in splits.items():
+        pq.write_table(
+            pa.Table.from_pandas(rows_of, preserve_index=False), path / f"{split}.parquet"
+        )
     norm = {
         "features": {f: {"mean": 15.0, "std": 8.0} for f in feats},
         "actions": {a: {"mean": 0.0, "std": 0.5} for a in acts},
@@ -78,9 +83,9 @@ def make_dataset(root: Path, rows: int, feature_set: str = "1d", vehicles: int =
                 "features": [{"name": f, "unit": ""} for f in feats],
                 "actions": [{"name": a, "unit": "m/s^2"} for a in acts],
                 "norm": norm,
-                "rows": {"test": rows},
+                "rows": {split: len(rows_of) for split, rows_of in splits.items()},
                 "oracle": None,
-                "outputs": {"test.parquet": file_digest(path / "test.parquet")},
+                "outputs": {f"{s}.parquet": file_digest(path / f"{s}.parquet") for s in splits},
             }
         )
     )
