@@ -101,6 +101,13 @@ BENCHES = [
         True,
     ),
     (
+        "outer",
+        "the outer levels over trainer seeds: oracle ratios at 0.001 and 0.999, fit times",
+        "benchmarks.bench_outer",
+        ["--methods", "QR-noncrossing", "--seeds", "0"] if QUICK else [],
+        True,
+    ),
+    (
         "scale",
         "at highD scale: prepare, training samples/s, projected reproduction",
         "benchmarks.bench_scale",
