@@ -300,6 +300,10 @@ TINY_STUDY = [
     "risk.threshold=30",
     "risk.ce_rollouts=20",
     "risk.stages=2",
+    "risk.design_candidates=3",
+    "risk.design_rounds=1",
+    "risk.design_bisections=2",
+    "risk.design_refine=1",
     "risk.rollouts=24",
     "risk.batch=16",
     "risk.failures=2",
@@ -347,8 +351,9 @@ def test_cli_sweep_of_shards_and_merge(trained, tmp_path):
     sweep = last_output(run_cli("risk", "-m", *args, "risk.shard=0,1", cwd=ROOT))
     merged = last_output(run_cli("risk", f"paths.root={tmp_path}", f"merge=[{sweep}]", cwd=ROOT))
     m = json.loads((merged / "metrics.json").read_text())
-    ce = m["cross_entropy"]["rollouts"]  # 1 or 2 stages of 2 x 20, counted once
-    assert m["shards_run"] == [0, 1] and ce in (40, 80) and m["rollouts"] == 2 * 24 + ce
+    tuning = m["tuning"]["rollouts"]  # the design search's, counted once
+    assert m["tuning"]["method"] == "design" and tuning >= 2 * 3
+    assert m["shards_run"] == [0, 1] and m["rollouts"] == 2 * 24 + tuning
     assert 0 <= m["ci"][0] <= m["estimate"] <= m["ci"][1]
     fail = pd.read_parquet(merged / "failures.parquet")
     learned = fail[fail["vehicle"] > 1]
@@ -382,18 +387,36 @@ def test_bad_inputs_are_one_line_exit_2(overrides, message, tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr
 
 
-def test_an_event_never_seen_in_tuning_says_what_to_change(trained, tmp_path):
+@pytest.mark.parametrize(
+    "method, message",
+    [
+        (
+            "ce",
+            "no rollout of the 2 cross-entropy stages.*raise risk.stages or risk.ce_rollouts,"
+            r" start stressed \(risk.start=-1",
+        ),
+        (
+            "design",
+            r"no mean-path rollout of the design search \(6 rollouts\).* shifts up to"
+            " risk.max_shift=0.1.*raise risk.max_shift",
+        ),
+    ],
+)
+def test_an_event_never_seen_in_tuning_says_what_to_change(method, message, trained, tmp_path):
     from tailq.risk.task import run
 
     cfg = compose(
-        "risk", [f"run={trained}", f"paths.root={tmp_path}", *TINY_STUDY, "risk.event=collision"]
+        "risk",
+        [
+            f"run={trained}",
+            f"paths.root={tmp_path}",
+            *TINY_STUDY,
+            "risk.event=collision",
+            f"risk.method={method}",
+            "risk.max_shift=0.1",
+        ],
     )
-    with pytest.raises(
-        TailqError,
-        match="no rollout of the 2 cross-entropy stages.*raise"
-        " risk.stages or risk.ce_rollouts, start stressed"
-        r" \(risk.start=-1",
-    ):
+    with pytest.raises(TailqError, match=message):
         run(cfg)
     assert not (tmp_path / "risk").exists()
 

@@ -16,7 +16,7 @@ from tailq.rollout.processes import LevelProcess, ProcessPolicy
 from tailq.rollout.scenarios import Scenarios
 from tailq.rollout.trajectories import Rollouts
 
-__all__ = ["Platoon", "Batch", "simulate", "seed_of", "failure_frame"]
+__all__ = ["Platoon", "Batch", "MeanPath", "simulate", "seed_of", "failure_frame"]
 
 
 @dataclass
@@ -59,6 +59,27 @@ class Batch:
     event_level: float  # the severity at which the event starts
 
 
+class _Zeros:
+    """A generator whose standard normal draws are all 0."""
+
+    def standard_normal(self, n: int) -> np.ndarray:
+        return np.zeros(n)
+
+
+class MeanPath(LevelProcess):
+    """The level process with every innovation at its mean: x = μ of the shift (all drivers
+    active), so the rollout is deterministic and ``log_ratio`` = Σ μ²/2 over the innovations
+    that drove it, the naturalistic log density's distance from its mode, ½‖x‖²."""
+
+    @property
+    def rng(self) -> _Zeros:
+        return _Zeros()
+
+    @rng.setter
+    def rng(self, value) -> None:  # LevelProcess seeds one; its draws are all replaced by 0
+        pass
+
+
 def seed_of(seed: int, *key: int) -> int:
     """An independent stream's seed for one batch of one stage (and shard).
 
@@ -77,15 +98,23 @@ def simulate(
     seed: int,
     event: str,
     threshold: float | None,
+    rows: np.ndarray | None = None,
+    mean_path: bool = False,
 ) -> Batch:
-    """Roll out the platoon of ``scenario[r]`` for every r with innovations from ``proposal``."""
+    """Roll out the platoon of ``scenario[r]`` for every r with innovations from ``proposal``.
+
+    ``rows`` (R,): the proposal row of each rollout (default: its scenario's). ``mean_path``:
+    every innovation at its mean instead (:class:`MeanPath`), a
+    deterministic rollout whose ``log_w`` is −½‖μ‖² over the innovations it used (with a
+    proposal without the defensive share).
+    """
     m, rng = platoon.m, np.random.default_rng(seed)
-    shift = proposal.shift(scenario, sc.steps, rng)
+    shift = proposal.shift(scenario if rows is None else rows, sc.steps, rng)
     keep = np.tile(platoon.learned, len(scenario))  # (R M,) the ego's process is never asked
     shift = dataclasses.replace(
         shift, u0=np.where(keep, shift.u0, 0.0), eta=np.where(keep, shift.eta, 0.0)
     )
-    process = LevelProcess(
+    process = (MeanPath if mean_path else LevelProcess)(
         np.full(len(scenario) * m, 0.5),
         platoon.rho,
         platoon.style,

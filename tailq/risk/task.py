@@ -18,12 +18,13 @@ from tailq.data.dataset import load_prepared
 from tailq.device import resolve_device
 from tailq.errors import TailqError
 from tailq.progress import progress
+from tailq.risk.design import design_point, unflatten
 from tailq.risk.estimate import estimate
 from tailq.risk.figures import convergence, plot_convergence
 from tailq.risk.proposal import Proposal
 from tailq.risk.sampler import Batch, Platoon, failure_frame, seed_of, simulate
 from tailq.risk.shards import SAMPLE_COLUMNS, read_shards, shard_sizes, top_failures
-from tailq.risk.tuning import cross_entropy
+from tailq.risk.tuning import Tuned, cross_entropy
 from tailq.rollout.ego import load_ego
 from tailq.rollout.platoon import Event, script_leader
 from tailq.rollout.plots import plot_spacetime
@@ -40,8 +41,9 @@ from tailq.runs import (
 
 __all__ = ["run", "persistence"]
 
-# stream keys of seed_of: the CE stages, the final stage's shards, plain Monte Carlo
-_CE, _FINAL, _PLAIN = 0, 1, 2
+# stream keys of seed_of: the CE stages, the final stage's shards, plain Monte Carlo, the
+# design search's directions
+_CE, _FINAL, _PLAIN, _DESIGN = 0, 1, 2, 3
 
 
 def persistence(r: DictConfig, run_dir: Path) -> dict:
@@ -134,30 +136,72 @@ class _Study:
                 self.bar.advance(len(batch.scenario))
             yield b, rank[rows], batch
 
-    def tune(self):
-        k = self.k
+    def tune(self) -> Tuned:
+        """The proposal by ``risk.method``: the design search or the cross-entropy stages."""
+        k, pl = self.k, self.platoon
+        start = Proposal.stressed(
+            self.sc.count, pl.m, int(k.windows), float(k.start), pl.rho, pl.style, pl.learned
+        )
+        common = {
+            "elite": float(k.elite),
+            "max_shift": float(k.max_shift),
+            "relevant": _relevant(pl.rho, pl.style),
+            "learned": pl.learned,
+            "start": start,
+        }
+        if k.method == "design":
+            return design_point(
+                self._mean_paths,
+                self.sc.count,
+                pl.m,
+                int(k.windows),
+                self.sc.steps,
+                candidates=int(k.design_candidates),
+                rounds=int(k.design_rounds),
+                bisections=int(k.design_bisections),
+                refine=int(k.design_refine),
+                seed=seed_of(int(k.seed), _DESIGN),
+                **common,
+            )
 
         def stage(proposal: Proposal, i: int) -> Batch:
             return _concat([b for _, _, b in self._batches(proposal, int(k.ce_rollouts), (_CE, i))])
 
-        pl = self.platoon
-        start = Proposal.stressed(
-            self.sc.count, pl.m, int(k.windows), float(k.start), pl.rho, pl.style, pl.learned
-        )
         return cross_entropy(
             stage,
             self.sc.count,
-            self.platoon.m,
+            pl.m,
             int(k.windows),
             stages=int(k.stages),
-            elite=float(k.elite),
             smoothing=float(k.smoothing),
-            max_shift=float(k.max_shift),
-            relevant=_relevant(self.platoon.rho, self.platoon.style),
-            learned=self.platoon.learned,
             pooled=bool(k.pool),
-            start=start,
+            **common,
         )
+
+    def _mean_paths(
+        self, theta: np.ndarray, scenario: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Severity, event and cost ½‖μ‖² (N,) of the mean-path rollouts of the shifts
+        ``theta`` (N, P) (rows of ``flatten``) in ``scenario`` (N,)."""
+        proposal = unflatten(theta, self.platoon.m, int(self.k.windows))
+        size, out = int(self.k.batch), []
+        for start in range(0, len(scenario), size):
+            rows = np.arange(start, min(start + size, len(scenario)))
+            b = simulate(
+                self.sc,
+                self.platoon,
+                proposal,
+                scenario[rows],
+                0,  # a mean path draws nothing
+                str(self.k.event),
+                self.k.threshold,
+                rows=rows,
+                mean_path=True,
+            )
+            out.append((b.severity, b.event, -b.log_w))  # log_w = -½‖μ‖² (no defensive)
+        if self.bar is not None:
+            self.bar.advance(len(scenario))
+        return tuple(np.concatenate(x) for x in zip(*out, strict=True))
 
     def final(
         self, proposal: Proposal, shard: int, n: int
@@ -223,6 +267,29 @@ class _Study:
         )
 
 
+def _check_tuned(tuned: Tuned, k: DictConfig) -> None:
+    """An event never seen in tuning is an error that says what to change."""
+    if tuned.events:
+        return
+    nearer = " or ask for a nearer event (risk.event=gap_below / ttc_below with risk.threshold)"
+    if k.method == "design":
+        raise TailqError(
+            f"risk.event={k.event}: no mean-path rollout of the design search"
+            f" ({tuned.rollouts} rollouts) had the event with"
+            f" shifts up to risk.max_shift={k.max_shift:g}; the lowest severity reached was"
+            f" {tuned.best:.3g}; raise risk.max_shift, risk.design_rounds or"
+            " risk.design_candidates, start the search stressed (risk.start=-1: the"
+            " learned drivers brake; +1: they accelerate)," + nearer
+        )
+    raise TailqError(
+        f"risk.event={k.event}: no rollout of the {len(tuned.stages)} cross-entropy"
+        f" stages ({tuned.rollouts} rollouts) had the event; the lowest severity"
+        f" reached was {tuned.best:.3g} (level {tuned.stages[-1]['level_median']:.3g}"
+        " at the last stage); raise risk.stages or risk.ce_rollouts, start stressed"
+        " (risk.start=-1: the learned drivers brake; +1: they accelerate)," + nearer
+    )
+
+
 def _trained_range(learned) -> tuple[float, float]:
     """The outer levels the run was trained at (a QR without a tail is flat beyond them)."""
     levels = learned.model.fixed_levels
@@ -241,10 +308,24 @@ def _check_model(learned, variant) -> None:
         )
 
 
-def _report(results: dict, beyond: dict, trained: tuple[float, float], k: DictConfig) -> dict:
-    """The pooled keys at the top of metrics.json, the failure-level shares and warnings."""
+def _report(
+    results: dict,
+    beyond: dict,
+    trained: tuple[float, float],
+    k: DictConfig,
+    cost: list[float] | None = None,
+) -> dict:
+    """The pooled keys at the top of metrics.json, the failure-level shares and warnings
+    (``cost``: the design points' ½‖x*‖², inf or null for a scenario without one)."""
     pooled = results["pooled"]
     warn = []
+    missing = [s for s, c in enumerate(cost or []) if c is None or not np.isfinite(c)]
+    if missing:
+        warn.append(
+            f"the design search found no event point for scenarios {missing} (up to"
+            f" risk.max_shift={k.max_shift:g}): they were sampled naturalistically, so their"
+            " estimates are plain Monte Carlo"
+        )
     if pooled["ess"] < float(k.ess_warning):
         warn.append(
             f"the weighted sample's effective size is {pooled['ess']:.3g}, below"
@@ -317,7 +398,7 @@ def _write(
     atomic_write_json(out / "metrics.json", json_safe(metrics))
     plot_convergence(
         curve,
-        int(metrics["cross_entropy"]["rollouts"]),
+        int(metrics["tuning"]["rollouts"]),
         plain_curve,
         title,
         out / "figures" / "convergence.png",
@@ -334,7 +415,7 @@ def _merge(cfg: DictConfig) -> Path:
         .reset_index(drop=True)
     )
     k = OmegaConf.create(first["risk"])
-    ce = np.asarray(first["cross_entropy"]["per_scenario_rollouts"], np.float64)
+    ce = np.asarray(first["tuning"]["per_scenario_rollouts"], np.float64)
     results = estimate(samples, ce, float(k.defensive), int(k.bootstrap), int(k.seed))
     beyond = {
         key: sum(s.metrics["failure_levels_beyond_trained"][key] for s in shards)
@@ -347,7 +428,7 @@ def _merge(cfg: DictConfig) -> Path:
         **provenance(),
         "merged": [str(s.path) for s in shards],
         "shards_run": sorted(int(x) for x in samples["shard"].unique()),
-        **_report(results, beyond, trained, k),
+        **_report(results, beyond, trained, k, first["tuning"]["design_cost"]),
     }
     metrics["failures"] = _failure_rows(failures)
     out = new_run_dir(cfg.paths.root, "risk", "merge")
@@ -437,21 +518,17 @@ def run(cfg: DictConfig) -> Path:
     study = _Study(cfg, sc, platoon, trained)
     sizes = shard_sizes(int(k.rollouts), int(k.shards))
     shards = list(range(int(k.shards))) if k.shard is None else [int(k.shard)]
-    total = sc.count * (
-        int(k.ce_rollouts) * int(k.stages) + sum(sizes[i] for i in shards) + int(k.plain)
-    )
+    tuning = (
+        (int(k.design_candidates) * int(k.design_rounds) + 4 * int(k.design_refine))
+        * (1 + int(k.design_bisections))
+        if k.method == "design"
+        else int(k.ce_rollouts) * int(k.stages)
+    )  # at most, per scenario
+    total = sc.count * (tuning + sum(sizes[i] for i in shards) + int(k.plain))
     with progress("risk", total=total, unit="rollouts", enabled=bool(cfg.progress)) as bar:
         study.bar = bar
         tuned = study.tune()
-        if tuned.events == 0:
-            raise TailqError(
-                f"risk.event={k.event}: no rollout of the {len(tuned.stages)} cross-entropy"
-                f" stages ({tuned.rollouts} rollouts) had the event; the lowest severity"
-                f" reached was {tuned.best:.3g} (level {tuned.stages[-1]['level_median']:.3g}"
-                " at the last stage); raise risk.stages or risk.ce_rollouts, start stressed"
-                " (risk.start=-1: the learned drivers brake; +1: they accelerate), or ask for"
-                " a nearer event (risk.event=gap_below / ttc_below with risk.threshold)"
-            )
+        _check_tuned(tuned, k)
         proposal = Proposal(
             tuned.proposal.u0, tuned.proposal.eta, tuned.proposal.eps, float(k.defensive)
         )
@@ -488,17 +565,19 @@ def run(cfg: DictConfig) -> Path:
         "proposal": {
             "family": "mean shifts of u_0, eta and eps_t (piecewise constant over"
             " risk.windows windows) per position, "
-            + ("shared by all scenarios" if k.pool else "per scenario"),
+            + ("shared by all scenarios" if k.pool and k.method == "ce" else "per scenario"),
             "sha256": hashlib.sha256(json.dumps(proposal_dict).encode()).hexdigest(),
         },
-        "cross_entropy": {
+        "tuning": {
+            "method": str(k.method),
             "rollouts": tuned.rollouts,
             "stages": tuned.stages,
             "events": tuned.events,
             "per_scenario_rollouts": ce.tolist(),
+            "design_cost": tuned.cost,
         },
         "shards_run": shards,
-        **_report(results, beyond, trained, k),
+        **_report(results, beyond, trained, k, tuned.cost),
         "plain_mc": estimate(plain, np.zeros(sc.count), 1.0, 0, 0)["pooled"]
         if plain is not None
         else None,

@@ -1,4 +1,4 @@
-"""Multilevel adaptive cross-entropy tuning of the proposal, per scenario."""
+"""Multilevel adaptive cross-entropy tuning of the proposal, per scenario or pooled."""
 
 from __future__ import annotations
 
@@ -22,6 +22,8 @@ class Tuned:
     stages: list[dict] = field(default_factory=list)
     events: int = 0  # event rollouts over all stages
     best: float = np.inf  # the lowest severity reached
+    # the design search: per scenario ½‖x*‖² of its design point (inf: none found)
+    cost: list[float] | None = None
 
 
 def _weighted_mean(num: np.ndarray, den: np.ndarray, old: np.ndarray) -> np.ndarray:

@@ -105,7 +105,7 @@ class LevelProcess:
             self.history = np.full((n, shift.steps + 1), np.nan)
             self.count = np.zeros(n, dtype=np.int64)
         self.offset = np.sqrt(style) * eta  # (A,) per-driver style
-        self.u = u0  # (A,) stationary start
+        self.u = u0.copy()  # (A,) stationary start (x_u0 keeps the draw)
         self.started = np.zeros(n, dtype=bool)
 
     def _draw(self, z: np.ndarray, mu: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
