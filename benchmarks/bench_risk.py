@@ -10,16 +10,30 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import torch
 
-from benchmarks.bench_models import _train
-from benchmarks.bench_training import _prepared
+from benchmarks.common import known_truth_dataset, train_run
 from tailq.config import compose
 from tailq.errors import TailqError
 
 
+def _log10_estimate(out: Path) -> float | None:
+    """log10 p̂ from the run's log weights (log-mean-exp per scenario, then their mean): p̂
+    itself underflows float64 below ~1e-308."""
+    s = pd.read_parquet(out / "samples.parquet")
+    per = []
+    for _, g in s.groupby("scenario"):
+        lw = g["log_w"].to_numpy()[g["event"].to_numpy()]
+        per.append(np.logaddexp.reduce(lw) - np.log(len(g)) if len(lw) else -np.inf)
+    total = np.logaddexp.reduce(np.asarray(per)) - np.log(len(per))
+    return float(total / np.log(10)) if np.isfinite(total) else None
+
+
 def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
-    """``tailq risk`` in-process (its table not printed); its metrics.json and wall time."""
+    """``tailq risk`` in-process (its table not printed); its metrics.json (with
+    ``log10_estimate``) and wall time."""
     from tailq.risk.task import run
 
     start = time.perf_counter()
@@ -36,7 +50,9 @@ def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
                 ],
             )
         )
-    return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start
+    took = time.perf_counter() - start
+    m = json.loads((out / "metrics.json").read_text())
+    return {**m, "log10_estimate": _log10_estimate(out)}, took
 
 
 def _fmt(x: float | None, f: str = "{:.3g}") -> str:
@@ -82,22 +98,25 @@ def unbiased(
 
 def efficiency(runs: dict[str, Path], tmp: Path, common: list[str], rhos: list[float]) -> list[str]:
     lines = [
-        "| drivers | ρ | p̂ | 95 % CI | rel. half-width | ESS | rollouts (CE + final) |"
-        " acceleration | wall s |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| drivers | ρ | p̂ (log10) | 95 % CI | rel. half-width | ESS | events |"
+        " design cost ½‖x*‖² per scenario | rollouts (tuning) | acceleration | wall s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, run_dir in runs.items():
         for rho in rhos:
             try:
                 m, took = _risk(run_dir, tmp, [*common, f"rollout.rho={rho}"])
-            except TailqError as err:  # e.g. no collision in the stages: say so, go on
-                lines.append(f"| {name} | {rho:g} | {err} |" + " |" * 6)
+            except TailqError as err:  # e.g. no event in tuning: say so, go on
+                lines.append(f"| {name} | {rho:g} | {err} |" + " |" * 8)
                 continue
+            cost = m["tuning"]["design_cost"] or []
             lines.append(
-                f"| {name} | {rho:g} | {_fmt(m['estimate'])} | [{_fmt(m['ci'][0])},"
-                f" {_fmt(m['ci'][1])}] | {_fmt(m['rel_half_width'])} |"
-                f" {_fmt(m['ess'])} | {m['rollouts']:.0f}"
-                f" ({m['cross_entropy']['rollouts']}) |"
+                f"| {name} | {rho:g} | {_fmt(m['estimate'])}"
+                f" ({_fmt(m['log10_estimate'], '{:.2f}')}) |"
+                f" [{_fmt(m['ci'][0])}, {_fmt(m['ci'][1])}] | {_fmt(m['rel_half_width'])} |"
+                f" {_fmt(m['ess'])} | {m['event_rollouts']} |"
+                f" {', '.join(_fmt(c, '{:.1f}') for c in cost) or '-'} |"
+                f" {m['rollouts']:.0f} ({m['tuning']['rollouts']}) |"
                 f" {_fmt(m['acceleration'])} | {took:.0f} |"
             )
     return lines
@@ -107,22 +126,27 @@ def main(a: argparse.Namespace) -> str:
     torch.set_num_threads(a.threads)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        prepared = _prepared(tmp, a.recordings, a.minutes, None)
         runs = {}
-        with contextlib.redirect_stdout(io.StringIO()):
-            for method in a.methods:
-                runs[method.upper()] = _train(tmp, prepared.path, [f"method={method}"], None, None)[
-                    "run_dir"
-                ]
+        if a.run:  # a trained run instead of training one per method
+            runs["QR" if "QR" in Path(a.run).name else Path(a.run).name] = Path(a.run)
+        else:
+            prepared = known_truth_dataset(tmp, a.recordings, a.minutes, None)
+            with contextlib.redirect_stdout(io.StringIO()):
+                for method in a.methods:
+                    runs[method.upper()] = train_run(
+                        tmp, prepared.path, [f"method={method}"], None, None
+                    )["run_dir"]
         torch.set_num_threads(a.threads)  # training pinned one thread per job
         base = [
             "rollout.ego=tailq.rollout.ego:ACC",
             "rollout.style=0",
             f"rollout.followers={a.followers}",
             f"rollout.scenarios={a.scenarios}",
+            f"risk.method={a.method}",
             f"risk.ce_rollouts={a.ce_rollouts}",
             f"risk.stages={a.stages}",
             f"risk.pool={str(not a.per_scenario).lower()}",
+            f"risk.windows={a.windows}",
         ]
         check = [
             *base,
@@ -134,23 +158,30 @@ def main(a: argparse.Namespace) -> str:
         lines = [
             f"Data: {a.recordings} generated recordings × {a.minutes:g} min; models with"
             f" the default trainer; the ACC (tailq.rollout.ego:ACC) behind {a.followers}"
-            f" learned drivers, {a.scenarios} test-split scenarios; cross-entropy"
-            f" {a.ce_rollouts} rollouts per scenario and stage, at most {a.stages}"
-            f" stages ({'per scenario' if a.per_scenario else 'pooled'}); defensive"
-            " mixture 0.1; style 0.",
+            f" learned drivers, {a.scenarios} test-split scenarios; risk.method={a.method}"
+            + (
+                " (design search defaults)"
+                if a.method == "design"
+                else f", {a.ce_rollouts} rollouts per scenario and stage, at most {a.stages}"
+                f" stages ({'per scenario' if a.per_scenario else 'pooled'})"
+            )
+            + f"; {a.windows} windows; defensive mixture 0.1; style 0.",
             "",
             f"**Unbiasedness**: event min TTC < {a.ttc:g} s within {a.check_duration:g} s,"
             f" QR drivers, ρ = 0.9, {a.rollouts_check} final rollouts per scenario.",
             "",
         ]
         first = next(iter(runs.values()))
-        lines += unbiased(first, tmp, check, a.plain, a.seeds, a.rollouts_check)
+        if "unbiased" in a.parts:
+            lines += unbiased(first, tmp, check, a.plain, a.seeds, a.rollouts_check)
+        if "efficiency" not in a.parts:
+            return "\n".join(lines)
         lines += [
             f"**Efficiency**: collisions of the ACC within {a.duration:g} s,"
-            f" {a.rollouts} final rollouts per scenario, the first stage stressed by"
+            f" {a.rollouts} final rollouts per scenario, the tuning started stressed by"
             f" risk.start={a.start:g}. Acceleration = the rollouts plain"
             " MC needs for the same relative half-width at p̂, p̂ (1 − p̂) / Var(p̂), ÷ the"
-            " rollouts used, CE stages included.",
+            " rollouts used, tuning included; log10 p̂ from the log weights.",
             "",
         ]
         lines += efficiency(
@@ -173,6 +204,12 @@ if __name__ == "__main__":
     p.add_argument("--recordings", type=int, default=3)
     p.add_argument("--minutes", type=float, default=10.0)
     p.add_argument("--methods", nargs="+", default=["qr", "aqf-nlsq"])
+    p.add_argument("--run", help="a trained run to drive instead of training --methods")
+    p.add_argument("--method", choices=["design", "ce"], default="design")  # risk.method
+    p.add_argument("--windows", type=int, default=5)  # risk.windows
+    p.add_argument(
+        "--parts", nargs="+", choices=["unbiased", "efficiency"], default=["unbiased", "efficiency"]
+    )
     p.add_argument("--scenarios", type=int, default=10)
     p.add_argument("--followers", type=int, default=2)
     p.add_argument("--ce-rollouts", type=int, default=200)
