@@ -10,8 +10,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
 import torch
 
 from benchmarks.common import known_truth_dataset, train_run
@@ -19,21 +17,8 @@ from tailq.config import compose
 from tailq.errors import TailqError
 
 
-def _log10_estimate(out: Path) -> float | None:
-    """log10 p̂ from the run's log weights (log-mean-exp per scenario, then their mean): p̂
-    itself underflows float64 below ~1e-308."""
-    s = pd.read_parquet(out / "samples.parquet")
-    per = []
-    for _, g in s.groupby("scenario"):
-        lw = g["log_w"].to_numpy()[g["event"].to_numpy()]
-        per.append(np.logaddexp.reduce(lw) - np.log(len(g)) if len(lw) else -np.inf)
-    total = np.logaddexp.reduce(np.asarray(per)) - np.log(len(per))
-    return float(total / np.log(10)) if np.isfinite(total) else None
-
-
 def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
-    """``tailq risk`` in-process (its table not printed); its metrics.json (with
-    ``log10_estimate``) and wall time."""
+    """``tailq risk`` in-process (its table not printed); its metrics.json and wall time."""
     from tailq.risk.task import run
 
     start = time.perf_counter()
@@ -50,9 +35,7 @@ def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
                 ],
             )
         )
-    took = time.perf_counter() - start
-    m = json.loads((out / "metrics.json").read_text())
-    return {**m, "log10_estimate": _log10_estimate(out)}, took
+    return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start
 
 
 def _fmt(x: float | None, f: str = "{:.3g}") -> str:
@@ -181,7 +164,8 @@ def main(a: argparse.Namespace) -> str:
             f" {a.rollouts} final rollouts per scenario, the tuning started stressed by"
             f" risk.start={a.start:g}. Acceleration = the rollouts plain"
             " MC needs for the same relative half-width at p̂, p̂ (1 − p̂) / Var(p̂), ÷ the"
-            " rollouts used, tuning included; log10 p̂ from the log weights.",
+            " rollouts used, tuning included; log10 p̂ from the log weights"
+            " (metrics.json's log10_estimate).",
             "",
         ]
         lines += efficiency(

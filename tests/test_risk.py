@@ -267,6 +267,18 @@ def test_estimate_against_independent_formulas():
     assert pooled["max_weight_share"] == pytest.approx(4.0 / y.sum())
     # plain MC needs p (1 - p) / sd^2 rollouts for this precision; we used 16
     assert pooled["acceleration"] == pytest.approx(p * (1 - p) / sd**2 / 16)
+    assert pooled["log10_estimate"] == pytest.approx(np.log10(p))
+    # weights of e^-2000 underflow; the log estimate does not: scenario 0 has 3 of 4 at e^-2000
+    tiny = estimate(
+        samples.assign(log_w=np.r_[np.full(4, -2000.0), -2000.0, -2001, 0, 0]),
+        np.zeros(2),
+        0.0,
+        0,
+        0,
+    )
+    scenario0 = (-2000 + np.log(3 / 4)) / np.log(10)
+    assert tiny["per_scenario"][0]["estimate"] == 0.0
+    assert tiny["per_scenario"][0]["log10_estimate"] == pytest.approx(scenario0, rel=1e-12)
 
 
 def test_persistence_defaults_come_from_the_data_and_explicit_values_win(monkeypatch):

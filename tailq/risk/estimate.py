@@ -10,6 +10,13 @@ __all__ = ["Z95", "estimate", "scenario_estimates", "pooled"]
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
 
+def _log10_mean(log_y: np.ndarray, n: int) -> float | None:
+    """log10 of Σ exp(log_y) / n, in log space (p̂ underflows float64 below ~1e-308)."""
+    if not len(log_y) or not np.isfinite(np.max(log_y)):
+        return None
+    return float((np.logaddexp.reduce(log_y) - np.log(n)) / np.log(10.0))
+
+
 def _summary(
     p: float, var: float, y: np.ndarray, used: float, zero_upper: float | None, n: int
 ) -> dict:
@@ -53,7 +60,8 @@ def scenario_estimates(
         row = _summary(
             float(y.mean()), float(y.var(ddof=1)) / n, y, float(n + ce_rollouts[int(s)]), upper, n
         )
-        out.append({"scenario": int(s), **row})
+        log_y = g["log_w"].to_numpy()[g["event"].to_numpy()]
+        out.append({"scenario": int(s), **row, "log10_estimate": _log10_mean(log_y, n)})
     return out
 
 
@@ -64,6 +72,8 @@ def pooled(per: list[dict], samples: pd.DataFrame, n_boot: int, seed: int) -> di
     var = sum(r["variance"] for r in per) / len(per) ** 2
     y = np.where(samples["event"].to_numpy(), np.exp(samples["log_w"].to_numpy()), 0.0)
     out = _summary(float(p_s.mean()), var, y, float(sum(r["rollouts"] for r in per)), None, len(y))
+    logs = np.array([-np.inf if r["log10_estimate"] is None else r["log10_estimate"] for r in per])
+    out["log10_estimate"] = _log10_mean(logs * np.log(10.0), len(per))
     if out["estimate"] == 0:
         uppers = [r["ci"][1] for r in per]
         out["ci"][1] = None if None in uppers else float(np.mean(uppers))
