@@ -144,12 +144,18 @@ def test_the_drawn_u0_is_kept_while_the_process_moves_on():
     assert np.abs(z[:, -1] - z[:, 0]).max() > 0.1  # the state did move on
 
 
-def test_a_scenario_without_an_event_point_keeps_the_naturalistic_law():
+def test_a_scenario_without_an_event_point_keeps_the_naturalistic_law_and_every_rollout_counts():
     mean_paths, _ = _event(np.array([10.0, 100.0]), np.ones(3))  # 100 > 10 × max_shift
-    tuned = _search(mean_paths, 2)
+    ran = []
+
+    def counted(theta, scenario):
+        ran.append(len(scenario))
+        return mean_paths(theta, scenario)
+
+    tuned = _search(counted, 2)
     assert np.isfinite(tuned.cost[0]) and tuned.cost[1] == np.inf
     assert (flatten(tuned.proposal)[1] == 0).all()
-    assert tuned.events > 0 and tuned.rollouts > 2 * 24 * 8  # every round, bisections too
+    assert tuned.events > 0 and tuned.rollouts == sum(ran)
 
 
 @pytest.mark.parametrize(
