@@ -330,8 +330,9 @@ def _report(
         warn.append(
             f"the weighted sample's effective size is {pooled['ess']:.3g}, below"
             f" risk.ess_warning={k.ess_warning:g}: the CI may be too narrow (a few"
-            " weights dominate); raise risk.rollouts or risk.ce_rollouts, or"
-            " risk.defensive"
+            " weights dominate); raise risk.rollouts"
+            + (" or risk.ce_rollouts" if k.get("method") == "ce" else "")
+            + ", or risk.defensive"
         )
     for w in warn:
         print(f"warning: {w}", file=sys.stderr, flush=True)
