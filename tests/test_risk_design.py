@@ -1,5 +1,4 @@
-"""tailq risk's dominating-point proposal: the design point of a known event, the estimate
-from it where plain Monte Carlo sees nothing, the method option."""
+"""tailq risk's dominating-point proposal: design points and estimates of known events."""
 
 from __future__ import annotations
 

@@ -1,5 +1,4 @@
-"""The dominating-point proposal: the most likely failure point of the innovations, found by
-deterministic rollouts."""
+"""The dominating-point proposal: the innovations' most likely failure point, by mean paths."""
 
 from __future__ import annotations
 
