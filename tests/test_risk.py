@@ -279,6 +279,10 @@ def test_estimate_against_independent_formulas():
     scenario0 = (-2000 + np.log(3 / 4)) / np.log(10)
     assert tiny["per_scenario"][0]["estimate"] == 0.0
     assert tiny["per_scenario"][0]["log10_estimate"] == pytest.approx(scenario0, rel=1e-12)
+    # ... and neither do the scale-free keys: those of scenario 0's weights times e^2000
+    big = estimate(samples.assign(log_w=np.r_[np.zeros(4), 0.0, -1, 0, 0]), np.zeros(2), 0.0, 0, 0)
+    for key in ("rel_half_width", "ess", "max_weight_share", "event_rollouts"):
+        assert tiny["per_scenario"][0][key] == pytest.approx(big["per_scenario"][0][key]), key
 
 
 def test_persistence_defaults_come_from_the_data_and_explicit_values_win(monkeypatch):

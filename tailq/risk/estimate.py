@@ -18,50 +18,61 @@ def _log10_mean(log_y: np.ndarray, n: int) -> float | None:
 
 
 def _summary(
-    p: float, var: float, y: np.ndarray, used: float, zero_upper: float | None, n: int
+    p: float, rel_var: float, y: np.ndarray, used: float, zero_upper: float | None, n: int
 ) -> dict:
-    """Estimate, 95 % CI, relative half-width, ESS, largest weight share and acceleration."""
-    sd = float(np.sqrt(max(var, 0.0)))
-    total = float(y.sum())
-    if p > 0:
+    """Estimate, 95 % CI, relative half-width, ESS, largest weight share and acceleration,
+    from p̂, its relative variance Var(p̂) / p̂² and the weighted event indicators ``y``
+    scaled by any constant (the scale-free keys stay right where p̂'s weights underflow)."""
+    events = int(np.count_nonzero(y))
+    sd = p * float(np.sqrt(rel_var))
+    if events:
         ci = [max(0.0, p - Z95 * sd), p + Z95 * sd]
-        rel = Z95 * sd / p
+        rel = Z95 * float(np.sqrt(rel_var))
         # plain MC's variance p (1 - p) / n equals ours at n = p (1 - p) / var
-        plain = p * (1 - p) / var if var > 0 else np.inf
+        plain = (1 - p) / (p * rel_var) if p > 0 and rel_var > 0 else np.inf
         accel = plain / used
     else:  # no event: the naturalistic share of the rollouts bounds p (rule of three)
         ci, rel, plain, accel = [0.0, zero_upper], None, None, None
+    total = float(y.sum())
     return {
         "estimate": p,
-        "variance": var,
+        "variance": sd**2,
         "ci": ci,
         "rel_half_width": rel,
-        "ess": total**2 / float(np.sum(y**2)) if total > 0 else 0.0,
-        "max_weight_share": float(y.max()) / total if total > 0 else None,
+        "ess": total**2 / float(np.sum(y**2)) if events else 0.0,
+        "max_weight_share": float(y.max()) / total if events else None,
         "plain_mc_rollouts": plain,
         "rollouts": used,
         "acceleration": accel,
         "samples": n,
-        "event_rollouts": int(np.count_nonzero(y)),
+        "event_rollouts": events,
     }
+
+
+def _scaled(log_w: np.ndarray, event: np.ndarray) -> tuple[np.ndarray, float]:
+    """The event indicators times the weights over the largest event weight, and its log."""
+    top = float(log_w[event].max()) if event.any() else 0.0
+    return np.where(event, np.exp(log_w - top), 0.0), top
 
 
 def scenario_estimates(
     samples: pd.DataFrame, ce_rollouts: np.ndarray, defensive: float
 ) -> list[dict]:
     """Per scenario: the mean of w·1{event} over its final-stage rollouts, its variance
-    (sample variance / n), and the efficiency against plain Monte Carlo with the CE stages'
+    (sample variance / n), and the efficiency against plain Monte Carlo with the tuning's
     rollouts of the scenario counted."""
     out = []
     for s, g in samples.groupby("scenario", sort=True):
-        y = np.where(g["event"].to_numpy(), np.exp(g["log_w"].to_numpy()), 0.0)
+        event, log_w = g["event"].to_numpy(), g["log_w"].to_numpy()
+        y, top = _scaled(log_w, event)  # (n,) w 1{event} / e^top
         n = len(y)
+        mean = float(y.mean())
+        rel_var = float(y.var(ddof=1)) / n / mean**2 if mean > 0 else 0.0
         upper = 3.0 / (defensive * n) if defensive > 0 else None
         row = _summary(
-            float(y.mean()), float(y.var(ddof=1)) / n, y, float(n + ce_rollouts[int(s)]), upper, n
+            float(np.exp(top)) * mean, rel_var, y, float(n + ce_rollouts[int(s)]), upper, n
         )
-        log_y = g["log_w"].to_numpy()[g["event"].to_numpy()]
-        out.append({"scenario": int(s), **row, "log10_estimate": _log10_mean(log_y, n)})
+        out.append({"scenario": int(s), **row, "log10_estimate": _log10_mean(log_w[event], n)})
     return out
 
 
@@ -69,12 +80,17 @@ def pooled(per: list[dict], samples: pd.DataFrame, n_boot: int, seed: int) -> di
     """The average over the drawn scenarios, its weighted-sample CI (the scenarios' variances
     added) and a percentile CI resampling the scenarios (the spread of p between them)."""
     p_s = np.array([r["estimate"] for r in per])
-    var = sum(r["variance"] for r in per) / len(per) ** 2
-    y = np.where(samples["event"].to_numpy(), np.exp(samples["log_w"].to_numpy()), 0.0)
-    out = _summary(float(p_s.mean()), var, y, float(sum(r["rollouts"] for r in per)), None, len(y))
     logs = np.array([-np.inf if r["log10_estimate"] is None else r["log10_estimate"] for r in per])
+    # Var(p̂) / p̂² = Σ_s Var_s / (Σ_s p_s)², with p_s relative to the largest (no underflow)
+    w = 10.0 ** (logs - logs.max()) if np.isfinite(logs.max()) else np.zeros(len(per))
+    rel = np.array([(r["rel_half_width"] or 0.0) / Z95 for r in per])
+    rel_var = float(np.sum((rel * w) ** 2) / np.sum(w) ** 2) if w.sum() > 0 else 0.0
+    y, _ = _scaled(samples["log_w"].to_numpy(), samples["event"].to_numpy())
+    out = _summary(
+        float(p_s.mean()), rel_var, y, float(sum(r["rollouts"] for r in per)), None, len(y)
+    )
     out["log10_estimate"] = _log10_mean(logs * np.log(10.0), len(per))
-    if out["estimate"] == 0:
+    if not out["event_rollouts"]:
         uppers = [r["ci"][1] for r in per]
         out["ci"][1] = None if None in uppers else float(np.mean(uppers))
     if n_boot > 0:
