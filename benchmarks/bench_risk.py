@@ -98,7 +98,7 @@ def efficiency(runs: dict[str, Path], tmp: Path, common: list[str], rhos: list[f
                 f" ({_fmt(m['log10_estimate'], '{:.2f}')}) |"
                 f" [{_fmt(m['ci'][0])}, {_fmt(m['ci'][1])}] | {_fmt(m['rel_half_width'])} |"
                 f" {_fmt(m['ess'])} | {m['event_rollouts']} |"
-                f" {', '.join(_fmt(c, '{:.1f}') for c in cost) or '-'} |"
+                f" {', '.join('/'.join(_fmt(x, '{:.1f}') for x in c) for c in cost) or '-'} |"
                 f" {m['rollouts']:.0f} ({m['tuning']['rollouts']}) |"
                 f" {_fmt(m['acceleration'])} | {took:.0f} |"
             )
@@ -130,6 +130,7 @@ def main(a: argparse.Namespace) -> str:
             f"risk.stages={a.stages}",
             f"risk.pool={str(not a.per_scenario).lower()}",
             f"risk.windows={a.windows}",
+            f"risk.design_points={a.design_points}",
         ]
         check = [
             *base,
@@ -148,7 +149,8 @@ def main(a: argparse.Namespace) -> str:
                 else f", {a.ce_rollouts} rollouts per scenario and stage, at most {a.stages}"
                 f" stages ({'per scenario' if a.per_scenario else 'pooled'})"
             )
-            + f"; {a.windows} windows; defensive mixture 0.1; style 0.",
+            + f"; {a.windows} windows; {a.design_points} design point(s) per scenario;"
+            " defensive mixture 0.1; style 0.",
             "",
             f"**Unbiasedness**: event min TTC < {a.ttc:g} s within {a.check_duration:g} s,"
             f" QR drivers, ρ = 0.9, {a.rollouts_check} final rollouts per scenario.",
@@ -191,6 +193,7 @@ if __name__ == "__main__":
     p.add_argument("--run", help="a trained run to drive instead of training --methods")
     p.add_argument("--method", choices=["design", "ce"], default="design")  # risk.method
     p.add_argument("--windows", type=int, default=5)  # risk.windows
+    p.add_argument("--design-points", type=int, default=1)  # risk.design_points
     p.add_argument(
         "--parts", nargs="+", choices=["unbiased", "efficiency"], default=["unbiased", "efficiency"]
     )

@@ -363,12 +363,19 @@ def test_four_shards_merged_equal_one_run(trained, tmp_path):
 
 
 def test_cli_sweep_of_shards_and_merge(trained, tmp_path):
-    args = [f"run={trained}", f"paths.root={tmp_path}", *TINY_STUDY, "risk.shards=2"]
+    args = [
+        f"run={trained}",
+        f"paths.root={tmp_path}",
+        *TINY_STUDY,
+        "risk.shards=2",
+        "risk.design_points=2",
+    ]
     sweep = last_output(run_cli("risk", "-m", *args, "risk.shard=0,1", cwd=ROOT))
     merged = last_output(run_cli("risk", f"paths.root={tmp_path}", f"merge=[{sweep}]", cwd=ROOT))
     m = json.loads((merged / "metrics.json").read_text())
     tuning = m["tuning"]["rollouts"]  # the design search's, counted once
-    assert m["tuning"]["method"] == "design" and tuning >= 2 * 3
+    assert m["tuning"]["method"] == "design" and tuning >= 2 * 2 * 3
+    assert np.shape(m["tuning"]["design_cost"]) == (2, 2)  # 2 design points per scenario
     assert m["shards_run"] == [0, 1] and m["rollouts"] == 2 * 24 + tuning
     assert 0 <= m["ci"][0] <= m["estimate"] <= m["ci"][1]
     fail = pd.read_parquet(merged / "failures.parquet")

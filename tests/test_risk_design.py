@@ -12,7 +12,7 @@ from test_risk import TINY_STUDY, _path
 
 from tailq.risk.design import design_point, flatten, unflatten
 from tailq.risk.estimate import estimate
-from tailq.risk.proposal import Proposal, log_weights
+from tailq.risk.proposal import Proposal, log_weights, mixture_log_weights
 from tailq.risk.sampler import MeanPath
 from tailq.rollout.processes import LevelProcess
 
@@ -128,6 +128,49 @@ def test_the_design_point_pushes_only_where_the_event_looks():
     y = np.where(hit, np.exp(log_w), 0.0)
     half = 1.96 * y.std(ddof=1) / np.sqrt(n)
     assert abs(y.mean() - _tail(c / 2)) < 2 * half and half / y.mean() < 0.15
+
+
+def test_a_mixture_of_two_design_points_estimates_an_event_with_two_failure_points():
+    """Either window's sum large: p = 1 − (1 − Φ̄(c0 / √5)) (1 − Φ̄(c1 / 2)), two failure
+    points of nearly equal cost (14.4, 12.5); the mixture of both, with weights from the
+    sufficient statistics, estimates p; with J = 1 those weights are the process's own."""
+    c0, c1, n = 12.0, 10.0, 6000
+    theta = np.array([[0.0, 0.0, c0 / 5, 0.0], [0.0, 0.0, 0.0, c1 / 4]])  # (J, 2 + W)
+    one = unflatten(theta, 1, W, 0.1)
+    mix = Proposal(one.u0, one.eta, one.eps, 0.1, components=2)
+    rng = np.random.default_rng(4)
+    shift = mix.shift(np.zeros(n, np.int64), K, rng)
+    process = LevelProcess(np.full(n, 0.5), 0.0, 0.0, 5, shift=shift)
+    _path(process, n, K)
+    sums = process.eps_sum  # (n, W)
+    hit = (sums[:, 0] >= c0) | (sums[:, 1] >= c1)
+    stats = (
+        process.x_u0[:, None],
+        process.x_eta[:, None],
+        sums[:, None],
+        process.eps_count[:, None],
+    )
+    log_w = mixture_log_weights(mix, np.zeros(n, np.int64), np.array([True]), *stats)
+    y = np.where(hit, np.exp(log_w), 0.0)
+    truth = 1 - (1 - _tail(c0 / math.sqrt(5))) * (1 - _tail(c1 / 2))
+    sd = y.std(ddof=1) / np.sqrt(n)
+    assert abs(y.mean() - truth) < 4 * sd and 1.96 * sd / truth < 0.1
+    assert hit.mean() > 0.3
+    single = Proposal(one.u0[:1], one.eta[:1], one.eps[:1], 0.1)
+    shift = single.shift(np.zeros(n, np.int64), K, rng)
+    process = LevelProcess(np.full(n, 0.5), 0.0, 0.0, 6, shift=shift)
+    _path(process, n, K)
+    stats = (
+        process.x_u0[:, None],
+        process.x_eta[:, None],
+        process.eps_sum[:, None],
+        process.eps_count[:, None],
+    )
+    np.testing.assert_allclose(
+        mixture_log_weights(single, np.zeros(n, np.int64), np.array([True]), *stats),
+        log_weights(process.log_ratio, 1, 0.1),
+        rtol=1e-12,
+    )
 
 
 def test_the_drawn_u0_is_kept_while_the_process_moves_on():

@@ -32,6 +32,9 @@ class RiskSection:
     design_rounds: int = field(default=3, metadata=rule(at_least(1)))
     design_bisections: int = field(default=10, metadata=rule(at_least(1)))
     design_refine: int = field(default=8, metadata=rule(at_least(0)))
+    # design points per scenario: independent searches (their own random directions) whose
+    # points the final stage mixes with equal shares, for events with several failure points
+    design_points: int = field(default=1, metadata=rule(at_least(1)))
     # final-stage rollouts per scenario (all shards together)
     rollouts: int = field(default=1000, metadata=rule(at_least(2)))
     # cross-entropy tuning: rollouts per scenario and stage, at most `stages` stages

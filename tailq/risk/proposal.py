@@ -9,7 +9,7 @@ import numpy as np
 
 from tailq.rollout.processes import InnovationShift
 
-__all__ = ["Proposal", "log_weights"]
+__all__ = ["Proposal", "log_weights", "mixture_log_weights"]
 
 
 @dataclass
@@ -21,13 +21,16 @@ class Proposal:
     few windows let the cross-entropy stages put the push there, while M (W + 2) numbers per
     scenario stay few enough to estimate from a stage's elite rollouts. Zero everywhere is
     the naturalistic law; positions without a learned driver (the vehicle under test) keep
-    zero. ``defensive`` is the share λ of rollouts drawn naturalistically.
+    zero. ``defensive`` is the share λ of rollouts drawn naturalistically. With
+    ``components`` J > 1 the rows are J shifts per scenario (scenario s's j-th at row
+    s J + j), mixed with equal shares: several design points of one scenario.
     """
 
-    u0: np.ndarray  # (S, M)
-    eta: np.ndarray  # (S, M)
-    eps: np.ndarray  # (S, M, W)
+    u0: np.ndarray  # (S J, M)
+    eta: np.ndarray  # (S J, M)
+    eps: np.ndarray  # (S J, M, W)
     defensive: float = 0.0
+    components: int = 1
 
     @classmethod
     def naturalistic(cls, scenarios: int, m: int, windows: int) -> Proposal:
@@ -68,9 +71,12 @@ class Proposal:
 
     def shift(self, scenario: np.ndarray, steps: int, rng: np.random.Generator) -> InnovationShift:
         """The shifts of the R M drivers of rollouts of ``scenario`` (R,) (driver r M + j at
-        position j), each rollout in the shifted component with probability 1 − λ."""
+        position j), each rollout in the shifted law with probability 1 − λ (then in one of
+        its scenario's J components, uniformly)."""
         m = self.u0.shape[1]
         active = rng.random(len(scenario)) >= self.defensive  # (R,)
+        if self.components > 1:
+            scenario = scenario * self.components + rng.integers(self.components, size=len(active))
         return InnovationShift(
             u0=self.u0[scenario].ravel(),
             eta=self.eta[scenario].ravel(),
@@ -85,6 +91,7 @@ class Proposal:
             "eta": self.eta.tolist(),
             "eps": self.eps.tolist(),
             "defensive": self.defensive,
+            "components": self.components,
         }
 
     @classmethod
@@ -94,6 +101,7 @@ class Proposal:
             np.asarray(d["eta"], np.float64),
             np.asarray(d["eps"], np.float64),
             float(d["defensive"]),
+            int(d["components"]),
         )
 
 
@@ -114,3 +122,40 @@ def log_weights(log_ratio: np.ndarray, m: int, defensive: float) -> np.ndarray:
     if defensive <= 0.0:
         return -s
     return -np.logaddexp(np.log(defensive), np.log1p(-defensive) + s)
+
+
+def mixture_log_weights(
+    proposal: Proposal,
+    scenario: np.ndarray,
+    learned: np.ndarray,
+    x_u0: np.ndarray,
+    x_eta: np.ndarray,
+    eps_sum: np.ndarray,
+    eps_count: np.ndarray,
+) -> np.ndarray:
+    """Log importance weights (R,) log p/q under the mixture q = λ p + (1 − λ) Σ_j q_j / J of
+    the J components of each rollout's scenario, from the innovations' sufficient
+    statistics: S_j = Σ (μ_j x − μ_j²/2) over the u_0, η (R, M) and the ε draws of each
+    window (sums and counts (R, M, W)) of the learned positions (M,).
+
+    Example:
+        >>> p = Proposal(np.array([[1.0], [-1.0]]), np.zeros((2, 1)), np.zeros((2, 1, 1)), 0.0, 2)
+        >>> one, none = np.ones((1, 1)), np.zeros((1, 1, 1))  # u_0 = η = 1, no ε drawn
+        >>> w = mixture_log_weights(p, np.array([0]), np.array([True]), one, one, none, none)
+        >>> bool(np.isclose(w[0], -np.log((np.exp(0.5) + np.exp(-1.5)) / 2)))
+        True
+    """
+    j = proposal.components
+    rows = scenario[:, None] * j + np.arange(j)  # (R, J)
+    on = learned[None, None, :]  # (1, 1, M)
+    u0, eta = proposal.u0[rows] * on, proposal.eta[rows] * on  # (R, J, M)
+    eps = proposal.eps[rows] * on[..., None]  # (R, J, M, W)
+    s = (
+        (u0 * x_u0[:, None] - 0.5 * u0**2).sum(axis=2)
+        + (eta * x_eta[:, None] - 0.5 * eta**2).sum(axis=2)
+        + (eps * eps_sum[:, None] - 0.5 * eps_count[:, None] * eps**2).sum(axis=(2, 3))
+    )  # (R, J) log q_j / p
+    mixed = np.logaddexp.reduce(s, axis=1) - np.log(j)  # (R,)
+    if proposal.defensive <= 0.0:
+        return -mixed
+    return -np.logaddexp(np.log(proposal.defensive), np.log1p(-proposal.defensive) + mixed)

@@ -10,7 +10,7 @@ import pandas as pd
 import torch
 
 from tailq.risk.events import severity
-from tailq.risk.proposal import Proposal, log_weights
+from tailq.risk.proposal import Proposal, log_weights, mixture_log_weights
 from tailq.rollout.batched import simulate_batched
 from tailq.rollout.processes import LevelProcess, ProcessPolicy
 from tailq.rollout.scenarios import Scenarios
@@ -127,16 +127,27 @@ def simulate(
     sev, hit, level = severity(ro, sc, m, platoon.ego, event, threshold)
     r_n, w = len(scenario), shift.eps.shape[1]
     density = np.where(keep, process.log_density, 0.0).reshape(r_n, m).sum(axis=1)
+    stats = (
+        process.x_u0.reshape(r_n, m),
+        process.x_eta.reshape(r_n, m),
+        process.eps_sum.reshape(r_n, m, w),
+        process.eps_count.reshape(r_n, m, w),
+    )
+    log_w = (
+        mixture_log_weights(proposal, np.asarray(scenario), platoon.learned, *stats)
+        if proposal.components > 1
+        else log_weights(process.log_ratio, m, proposal.defensive)
+    )
     return Batch(
         scenario=np.asarray(scenario),
-        log_w=log_weights(process.log_ratio, m, proposal.defensive),
+        log_w=log_w,
         severity=sev,
         event=hit,
         log_density=density,
-        x_u0=process.x_u0.reshape(r_n, m),
-        x_eta=process.x_eta.reshape(r_n, m),
-        eps_sum=process.eps_sum.reshape(r_n, m, w),
-        eps_count=process.eps_count.reshape(r_n, m, w),
+        x_u0=stats[0],
+        x_eta=stats[1],
+        eps_sum=stats[2],
+        eps_count=stats[3],
         levels=process.history.reshape(r_n, m, -1),
         rollouts=ro,
         event_level=level,

@@ -149,10 +149,14 @@ class _Study:
             "learned": pl.learned,
             "start": start,
         }
-        if k.method == "design":
-            return design_point(
-                self._mean_paths,
-                self.sc.count,
+        if k.method == "design":  # J independent searches per scenario, one batched search
+            j, s_n = int(k.design_points), self.sc.count
+            common["start"] = Proposal(
+                *(np.repeat(a, j, axis=0) for a in (start.u0, start.eta, start.eps))
+            )
+            tuned = design_point(
+                lambda theta, rows: self._mean_paths(theta, rows // j),
+                s_n * j,
                 pl.m,
                 int(k.windows),
                 self.sc.steps,
@@ -163,6 +167,9 @@ class _Study:
                 seed=seed_of(int(k.seed), _DESIGN),
                 **common,
             )
+            tuned.proposal.components = j
+            tuned.cost = np.reshape(tuned.cost, (s_n, j)).tolist()
+            return tuned
 
         def stage(proposal: Proposal, i: int) -> Batch:
             return _concat([b for _, _, b in self._batches(proposal, int(k.ce_rollouts), (_CE, i))])
@@ -316,10 +323,12 @@ def _report(
     cost: list[float] | None = None,
 ) -> dict:
     """The pooled keys at the top of metrics.json, the failure-level shares and warnings
-    (``cost``: the design points' ½‖x*‖², inf or null for a scenario without one)."""
+    (``cost``: per scenario its design points' ½‖x*‖², inf or null where none was found)."""
     pooled = results["pooled"]
     warn = []
-    missing = [s for s, c in enumerate(cost or []) if c is None or not np.isfinite(c)]
+    missing = [
+        s for s, c in enumerate(cost or []) if not any(x is not None and np.isfinite(x) for x in c)
+    ]
     if missing:
         warn.append(
             f"the design search found no event point for scenarios {missing} (up to"
@@ -522,6 +531,7 @@ def run(cfg: DictConfig) -> Path:
     tuning = (
         (int(k.design_candidates) * int(k.design_rounds) + 4 * int(k.design_refine))
         * (1 + int(k.design_bisections))
+        * int(k.design_points)
         if k.method == "design"
         else int(k.ce_rollouts) * int(k.stages)
     )  # at most, per scenario
@@ -531,7 +541,11 @@ def run(cfg: DictConfig) -> Path:
         tuned = study.tune()
         _check_tuned(tuned, k)
         proposal = Proposal(
-            tuned.proposal.u0, tuned.proposal.eta, tuned.proposal.eps, float(k.defensive)
+            tuned.proposal.u0,
+            tuned.proposal.eta,
+            tuned.proposal.eps,
+            float(k.defensive),
+            tuned.proposal.components,
         )
         parts = [study.final(proposal, i, sizes[i]) for i in shards]
         plain = study.plain(int(k.plain)) if int(k.plain) else None
@@ -566,6 +580,7 @@ def run(cfg: DictConfig) -> Path:
         "proposal": {
             "family": "mean shifts of u_0, eta and eps_t (piecewise constant over"
             " risk.windows windows) per position, "
+            + (f"a mixture of {k.design_points} design points " if k.method == "design" else "")
             + ("shared by all scenarios" if k.pool and k.method == "ce" else "per scenario"),
             "sha256": hashlib.sha256(json.dumps(proposal_dict).encode()).hexdigest(),
         },
