@@ -7,7 +7,6 @@ import ast
 import functools
 import inspect
 import io
-import textwrap
 import tokenize
 
 import yaml
@@ -137,32 +136,59 @@ def _settings(node: DictConfig, indent: str) -> list[str]:
     return lines
 
 
-@functools.cache
 def _comments(schema: type) -> dict[str, tuple[tuple[str, ...], str]]:
     """Each field's comments in the schema's source (and its bases'): the lines just above
     it, and the one after it on its own lines. A schema made at run time has none."""
     notes: dict[str, tuple[tuple[str, ...], str]] = {}
     for klass in reversed(schema.__mro__[:-1]):
         try:
-            source = textwrap.dedent(inspect.getsource(klass))
-        except (OSError, TypeError):
+            filename = inspect.getsourcefile(klass)
+        except TypeError:  # a built-in base
             continue
-        comments = {
-            tok.start[0]: tok.string.lstrip("#").strip()
-            for tok in tokenize.generate_tokens(io.StringIO(source).readline)
-            if tok.type == tokenize.COMMENT
-        }
-        lines = source.splitlines()
-        cls = ast.parse(source).body[0]
-        for field in getattr(cls, "body", []):
-            if not isinstance(field, ast.AnnAssign) or not isinstance(field.target, ast.Name):
-                continue
-            after = " ".join(
-                comments[n] for n in range(field.lineno, field.end_lineno + 1) if n in comments
-            )
-            above, n = [], field.lineno - 1
-            while n in comments and lines[n - 1].lstrip().startswith("#"):
-                above.insert(0, comments[n])
-                n -= 1
-            notes[field.target.id] = (tuple(above), after)
+        if filename is not None:
+            notes.update(_source_notes(filename).get(klass.__qualname__, {}))
+    return notes
+
+
+@functools.cache
+def _source_notes(filename: str) -> dict[str, dict[str, tuple[tuple[str, ...], str]]]:
+    """The field comments of every class in one source file, by qualified name: the file is
+    read, tokenized and parsed once (``inspect.getsource`` parses it again for each class)."""
+    with tokenize.open(filename) as f:
+        source = f.read()
+    comments = {
+        tok.start[0]: tok.string.lstrip("#").strip()
+        for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+        if tok.type == tokenize.COMMENT
+    }
+    lines = source.splitlines()
+    classes: dict[str, dict[str, tuple[tuple[str, ...], str]]] = {}
+
+    def visit(body: list[ast.stmt], prefix: str) -> None:
+        for node in body:
+            if isinstance(node, ast.ClassDef):
+                classes[prefix + node.name] = _field_notes(node, comments, lines)
+                visit(node.body, f"{prefix}{node.name}.")
+            elif isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                visit(node.body, f"{prefix}{node.name}.<locals>.")
+
+    visit(ast.parse(source).body, "")
+    return classes
+
+
+def _field_notes(
+    cls: ast.ClassDef, comments: dict[int, str], lines: list[str]
+) -> dict[str, tuple[tuple[str, ...], str]]:
+    notes = {}
+    for field in cls.body:
+        if not isinstance(field, ast.AnnAssign) or not isinstance(field.target, ast.Name):
+            continue
+        after = " ".join(
+            comments[n] for n in range(field.lineno, field.end_lineno + 1) if n in comments
+        )
+        above, n = [], field.lineno - 1
+        while n in comments and lines[n - 1].lstrip().startswith("#"):
+            above.insert(0, comments[n])
+            n -= 1
+        notes[field.target.id] = (tuple(above), after)
     return notes
