@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,11 +13,14 @@ from conftest import last_output, run_main
 from test_evaluate import make_prepared
 
 from tailq.models.conditional_tail import (
+    PATIENCE,
     ConditionalGPDTail,
     fit_conditional_tails,
+    prefer_state,
     stop_rows,
     wrap,
 )
+from tailq.models.tails import fit_gpd
 
 EDGE = 0.05  # the law's tails are exactly GPD beyond its 0.05 / 0.95 quantiles
 
@@ -312,3 +316,56 @@ def test_rollout_drives_with_a_conditional_tail(trained, tmp_path):
     assert json.loads((out / "metrics.json").read_text())["model"] == "QR+GPD"
     tail = pd.read_parquet(out / "trajectories.parquet")
     assert set(tail["policy"]) == {"QR+GPD", "log"}
+
+
+def test_prefer_state_keeps_the_state_fit_only_beyond_one_standard_error():
+    rng = np.random.default_rng(5)
+    for shift in (0.0, 0.02, 0.05, 0.2):
+        constant = rng.normal(1.0, 0.3, 400)
+        state = constant - shift + rng.normal(0.0, 0.5, 400)
+        gain = constant - state
+        se = gain.std(ddof=1) / np.sqrt(len(gain))  # the sample standard error, by hand
+        keep, mean, got_se = prefer_state(torch.tensor(state), torch.tensor(constant))
+        assert mean == pytest.approx(gain.mean()) and got_se == pytest.approx(se)
+        assert keep == (gain.mean() > se)
+    # a mean gain of 0.02 whose standard error is 0.15: the constant fit
+    assert not prefer_state(torch.zeros(3), torch.tensor([0.3, -0.2, -0.04]))[0]
+    # a state fit whose deviance is infinite on a held-out row (outside its support) loses
+    assert not prefer_state(torch.tensor([0.0, math.inf]), torch.tensor([1.0, 1.0]))[0]
+
+
+def test_a_constant_tail_on_few_exceedances_falls_back_to_the_constant_fit():
+    # xi and sigma / d(s) the same in every state (d(s) = q_0.95 - q_0.75 is 2.20 b(s)), so
+    # a state net on ~200 exceedances a side can only fit noise: the tail is the constant MLE
+    xi, ratio = 0.1, 0.5
+
+    def constant_law(s):
+        sigma = ratio * 2.1972 * (0.3 + 0.2 * s[:, 3])
+        return {side: (torch.full_like(sigma, xi), sigma) for side in ("lower", "upper")}
+
+    law = Known(EDGE, constant_law)
+    s, a = _rows(6000, 3, law)
+    groups = np.arange(len(s)) // 20
+    params = fit_conditional_tails(law, s, a, groups, "state", "state", 0.05, 0.25, 0.95, 30)
+    # the upper net did move (steps past the patience) on the fit part, and is set aside
+    assert params["dims"][0]["upper"]["steps"] > PATIENCE
+    tailed = wrap(law, params)
+    test, _ = _rows(500, 5, law)
+    fit = ~stop_rows(groups, len(s), 0)
+    q = law.quantiles(s, [0.05, 0.25, 0.75, 0.95]).double()[:, :, 0]  # (N, 4)
+    qt = law.quantiles(test, [0.05, 0.25, 0.75, 0.95]).double()[:, :, 0]
+    for side, alpha in (("lower", 1e-6), ("upper", 1 - 1e-6)):
+        assert params["dims"][0][side]["parametrisation"] == "constant", side
+        if side == "lower":
+            over, spread = q[:, 0] - a[:, 0], q[:, 1] - q[:, 0]
+            thr, d = qt[:, 0], qt[:, 1] - qt[:, 0]
+        else:
+            over, spread = a[:, 0] - q[:, 3], q[:, 3] - q[:, 2]
+            thr, d = qt[:, 3], qt[:, 3] - qt[:, 2]
+        keep = fit & (over > 0)
+        xi_hat, beta = fit_gpd((over[keep] / spread[keep]).numpy())  # the fit part's MLE
+        rate = float((over > 0).double().mean())
+        excess = beta * d * ((1e-6 / rate) ** -xi_hat - 1) / xi_hat  # POT quantile, by hand
+        want = thr - excess if side == "lower" else thr + excess
+        got = tailed.quantiles(test, [alpha])[:, 0, 0].double()
+        assert torch.allclose(got, want, rtol=1e-4), side

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -283,10 +285,16 @@ def _fit_side(
     net.mean.copy_(x.mean(0))
     net.std.copy_(x.std(0).clamp_min(1e-8))
     net.start_at(xi, beta)
+    # the constant alternative is the start itself, never moved: where training kept the
+    # start, the two are the same numbers and the state fit cannot win by rounding
+    const = copy.deepcopy(net)
+    const.shape = "constant"
+    const.mask.zero_()
     parts = [(s[m], thr[m], spread[m], over[m]) for m in (fit, held)]
     with torch.enable_grad():
         trained = _train_net(net, *parts)
     net.double()
+    const.double()
     return {
         "xi": xi,
         "beta": beta,
@@ -295,31 +303,88 @@ def _fit_side(
         "stop_exceedances": int(held.sum()),
         "rate": float((over > 0).double().mean()),
         **trained,
-        "net": net.to_json(),
-        "_net": net,
+        "_nets": {"state": net, "constant": const},
     }
 
 
 def _deviance(
     fits: list[dict], s: Tensor, a: Tensor, q: Tensor, stop: Tensor, side: str, j: int
-) -> list[float]:
-    """Each candidate's held-out deviance on one tail: the mean of -2 log f(a | s, a beyond the
-    outermost candidate's threshold) over the early-stop rows beyond that threshold, the same
-    rows for every candidate (q: (N, K, D), the candidates' thresholds then inners)."""
+) -> list[dict[str, Tensor]] | None:
+    """Each candidate's held-out deviances on one tail, per row and parametrisation
+    (``{"state": (n,), "constant": (n,)}``): -2 log f(a | s, a beyond the outermost
+    candidate's threshold) on the early-stop rows beyond that threshold, the same rows for
+    every candidate (q: (N, K, D), the candidates' thresholds then inners); None without such
+    rows."""
     sign = -1.0 if side == "lower" else 1.0
     out_thr = q[:, 0, j]  # the outermost candidate's threshold
     rows = stop & (sign * (a[:, j] - out_thr) > 0)
     if not rows.any():
-        return [math.nan] * len(fits)
+        return None
     values = []
     for k, fit in enumerate(fits):
         thr, inn = q[rows, 2 * k, j], q[rows, 2 * k + 1, j]
         spread = sign * (thr - inn)
-        sigma, xi = fit["_net"](s[rows].double(), thr, spread)
         z = sign * (a[rows, j] - thr)
         z_out = (sign * (out_thr[rows] - thr)).clamp_min(0)
-        values.append(float(2 * (gpd_nll(z, sigma, xi) + _log_survival(z_out, sigma, xi)).mean()))
+        per = {}
+        for name, net in fit["_nets"].items():
+            sigma, xi = net(s[rows].double(), thr, spread)
+            per[name] = 2 * (gpd_nll(z, sigma, xi) + _log_survival(z_out, sigma, xi))
+        values.append(per)
     return values
+
+
+def prefer_state(state: Tensor, constant: Tensor) -> tuple[bool, float, float]:
+    r"""The one-standard-error rule between a tail's state-dependent fit and its constant
+    one, from their held-out deviances per row (n,) on the same rows: the state's, only
+    where its mean gain :math:`\bar g` (:math:`g_i` = constant − state) exceeds the gain's
+    standard error :math:`\mathrm{sd}(g)/\sqrt n`. The state net was early-stopped on these
+    rows, so its deviance there is optimistic; a gain within the noise backs no more than one
+    shape and scale factor (Hastie, Tibshirani & Friedman 2009, sec. 7.10).
+
+    Returns:
+        (whether the state fit is kept, the mean gain, its standard error).
+
+    Example:
+        >>> prefer_state(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([1.5, 2.5, 3.5]))
+        (True, 0.5, 0.0)
+    """
+    gain = (constant - state).double()
+    if not bool(torch.isfinite(gain).all()):  # one outside a fit's support: the finite one
+        return bool(torch.isfinite(state).all()), math.nan, math.nan
+    mean = float(gain.mean())
+    se = float(gain.std() / math.sqrt(len(gain))) if len(gain) > 1 else math.inf
+    return mean > se, mean, se
+
+
+def _choose(
+    fits: list[list[dict]], s: Tensor, a: Tensor, q: Tensor, stop: Tensor, side: str
+) -> tuple[np.ndarray, list[list[dict]]]:
+    """Each candidate's held-out deviance on one tail, summed over the dims (K,), each dim's
+    parametrisation chosen by :func:`prefer_state` and written into its fit (``net``,
+    ``parametrisation``); and per candidate and dim the record of that choice."""
+    dev = np.zeros(len(fits))
+    records: list[list[dict]] = [[] for _ in fits]
+    for j in range(a.shape[1]):
+        per_row = _deviance([f[j] for f in fits], s, a, q, stop, side, j)
+        for k, fit in enumerate(f[j] for f in fits):
+            if per_row is None:  # no held-out evidence: nothing backs a state fit
+                name, gain, se, value = "constant", math.nan, math.nan, math.nan
+            else:
+                state, gain, se = prefer_state(per_row[k]["state"], per_row[k]["constant"])
+                name = "state" if state else "constant"
+                value = float(per_row[k][name].mean())
+            fit["parametrisation"] = name
+            fit["net"] = fit["_nets"][name].to_json()
+            dev[k] += value
+            records[k].append(
+                {
+                    "parametrisation": name,
+                    "state_gain": None if math.isnan(gain) else gain,
+                    "state_gain_se": None if math.isnan(se) else se,
+                }
+            )
+    return dev, records
 
 
 @torch.no_grad()
@@ -347,7 +412,10 @@ def fit_conditional_tails(
     :data:`CANDIDATES` (those the model predicts and whose fit part holds
     ``AUTO_MARGIN`` x ``min_exceedances`` exceedances in every dim) by the held-out deviance
     of :func:`_deviance`, summed over the dims; ``choice`` records candidates, values and
-    the choice.
+    the choice. At every threshold, each dim's tail keeps its trained net only where
+    :func:`prefer_state` finds it better than the constant MLE it started from on those
+    held-out rows; else the constant fit (``parametrisation`` in each side's entry): a state
+    net on a few hundred exceedances can fit them a little better and extrapolate worse.
 
     Returns:
         The parameters :class:`ConditionalGPDTail` takes (JSON-ready).
@@ -391,9 +459,7 @@ def fit_conditional_tails(
                 f" {[lv for lv, _ in levels]}; use more data, or set tail.lower/inner/upper"
             )
         cols = [c for k in kept for c in (2 * k, 2 * k + 1)]
-        dev = np.zeros(len(kept))
-        for j in range(a.shape[1]):
-            dev += np.asarray(_deviance([f[j] for f in fits], s64, a64, q[:, cols], stop, side, j))
+        dev, records = _choose(fits, s64, a64, q[:, cols], stop, side)
         best = int(np.nanargmin(dev)) if np.isfinite(dev).any() else len(kept) - 1
         k = kept[best]
         sides[side] = {
@@ -403,14 +469,17 @@ def fit_conditional_tails(
         }
         choice[side] = {
             "criterion": "held-out GPD deviance on the early-stop vehicles' exceedances over"
-            " the outermost candidate threshold (lower is better)",
+            " the outermost candidate threshold (lower is better), of each candidate's state"
+            " fit where it beats its constant fit there by more than one standard error"
+            " (else of the constant fit)",
             "candidates": [
                 {
                     "level": levels[kk][0],
                     "deviance": None if math.isnan(d) else d,
                     "fit_exceedances": min(f["fit_exceedances"] for f in fs),
+                    "dims": recs,
                 }
-                for kk, d, fs in zip(kept, dev.tolist(), fits, strict=True)
+                for kk, d, fs, recs in zip(kept, dev.tolist(), fits, records, strict=True)
             ],
             "chosen": levels[k][0],
         }
@@ -419,7 +488,7 @@ def fit_conditional_tails(
         dims.append(
             {
                 side: {
-                    **{k: v for k, v in sides[side]["dims"][j].items() if k != "_net"},
+                    **{k: v for k, v in sides[side]["dims"][j].items() if k != "_nets"},
                     "nominal": (
                         sides[side]["level"] if side == "lower" else 1 - sides[side]["level"]
                     ),
@@ -493,11 +562,12 @@ def fit_configured(
 ) -> dict:
     """The tail that the ``tail`` config asks for, fitted on held-out rows: today's constant
     GPD (:func:`~tailq.models.tails.fit_tails`) for ``shape=constant, scale=spread``, else a
-    conditional one (:func:`fit_conditional_tails`)."""
+    conditional one (:func:`fit_conditional_tails`); ``seconds`` records the fit's wall time."""
     from tailq.models.tails import fit_tails
 
+    start = time.perf_counter()
     if (tail.shape, tail.scale) == ("constant", "spread"):
-        return fit_tails(
+        params = fit_tails(
             model,
             s,
             a,
@@ -506,19 +576,22 @@ def fit_configured(
             inner=float(tail.inner),
             min_exceedances=int(tail.min_exceedances),
         )
-    return fit_conditional_tails(
-        model,
-        s,
-        a,
-        groups,
-        str(tail.shape),
-        str(tail.scale),
-        tail.lower,
-        tail.inner,
-        tail.upper,
-        int(tail.min_exceedances),
-        seed,
-    )
+    else:
+        params = fit_conditional_tails(
+            model,
+            s,
+            a,
+            groups,
+            str(tail.shape),
+            str(tail.scale),
+            tail.lower,
+            tail.inner,
+            tail.upper,
+            int(tail.min_exceedances),
+            seed,
+        )
+    params["seconds"] = time.perf_counter() - start  # the tail fit's cost beside training
+    return params
 
 
 def wrap(base: nn.Module, params: dict) -> GPDTail:
