@@ -15,6 +15,7 @@ import numpy as np
 from benchmarks.common import known_truth_dataset, markdown_row, train_run
 from tailq.config import compose
 from tailq.data.synthetic.model import HEAVY_PARAMS, Oracle, resolve_params, tail_of
+from tailq.evaluation.plan import level_key
 from tailq.models.base import PAPER_LEVELS
 
 LEVELS = [1e-6, 1e-5, 1e-4, 0.001, 0.999, 0.9999, 0.99999, 1 - 1e-6]  # issue 21's
@@ -102,6 +103,64 @@ def _error_row(label: str, errors, spread: np.ndarray) -> str:
     )
 
 
+EVIDENCE = (1e-5, 1e-4, 1 - 1e-4, 1 - 1e-5)  # evaluate's oracle-free exceedance levels
+
+
+def _times_alpha(rate: float, alpha: float) -> float:
+    """A rate of a < q̂_α as a multiple of the tail probability it should have (1: exact)."""
+    return (1 - rate if alpha > 0.5 else rate) / min(alpha, 1 - alpha)
+
+
+def _evidence(runs: dict[str, Path], entries, truth: str) -> list[str]:
+    """The oracle-free tables: each method's test exceedance rate of its first action dim with
+    the Clopper–Pearson 95 % CI (✗: α outside it) and the rows beyond q̂; the fit times."""
+    lines = [
+        "",
+        f"Oracle-free evidence, {truth} tail (`tailq evaluate`'s exceedance check, first"
+        " action dim): test rate of a < q̂ (×α), its exact 95 % CI (×α), rows beyond q̂;"
+        " ✗: α outside the CI:",
+        "",
+        "| method | " + " | ".join(_keys(list(EVIDENCE))) + " |",
+        "|" + " --- |" * (len(EVIDENCE) + 1),
+    ]
+    for name, run_dir in runs.items():
+        for e in entries(run_dir):
+            label = name if e["variant"] is None else f"{name}+{e['variant']}"
+            per = next(iter(((e.get("exceedance") or {}).get("per_dim") or {None: {}}).values()))
+            cells = []
+            for alpha in EVIDENCE:
+                c = per.get(level_key(alpha))
+                if c is None:
+                    cells.append("–")
+                    continue
+                lo, hi = sorted(_times_alpha(x, alpha) for x in c["ci"])
+                cells.append(
+                    f"{_times_alpha(c['rate'], alpha):.2f} [{lo:.2f}, {hi:.2f}] {c['beyond']}"
+                    + (" ✗" if c["outside"] else "")
+                )
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"Fit times, {truth} tail (s, wall, on the shared machine): training, the tail fit,"
+        " and the tail's share of the training time:",
+        "",
+        "| method | train | tail fit | tail / train |",
+        "| --- | --- | --- | --- |",
+    ]
+    for name, run_dir in runs.items():
+        summary = json.loads((run_dir / "summary.json").read_text())
+        seconds = (summary.get("tail") or {}).get("seconds")
+        train = summary["train_seconds"]
+        lines.append(
+            markdown_row(
+                name,
+                [train, seconds, None if seconds is None else 100 * seconds / train],
+                "{:.1f}",
+            )
+        )
+    return lines
+
+
 def _truth(
     tmp: Path,
     truth: str,
@@ -176,6 +235,7 @@ def _truth(
                 (e.get("quantile_error") or {}).get(k, {}).get("value") for k in _keys(LEVELS)
             ]
             lines.append(_error_row(label, errors, spread))
+    lines += _evidence(runs, entries, truth)
     if calibrated:
         lines += [
             "",
