@@ -247,8 +247,13 @@ def test_conditional_tail_from_the_cli_records_its_threshold_choice(feature_set,
     )
     tail = json.loads((run / "summary.json").read_text())["tail"]
     assert (tail["shape"], tail["scale"]) == ("state", "state")
+    assert tail["seconds"] > 0  # the tail fit's cost, beside train_seconds
     for side in ("lower", "upper"):
         cands = tail["choice"][side]["candidates"]
+        chosen = next(c for c in cands if c["level"] == tail["choice"][side]["chosen"])
+        used = [dim[side]["parametrisation"] for dim in tail["dims"]]
+        assert used == [r["parametrisation"] for r in chosen["dims"]]  # what the record says
+        assert set(used) <= {"state", "constant"}
         assert [c["level"] for c in cands]  # 6,000 val rows: 0.05 and 0.01 candidates at least
         best = min(cands, key=lambda c: c["deviance"])
         assert tail["choice"][side]["chosen"] == best["level"] == tail[side]
