@@ -29,7 +29,7 @@ from tailq.rollout.ego import load_ego
 from tailq.rollout.platoon import Event, script_leader
 from tailq.rollout.plots import plot_spacetime
 from tailq.rollout.scenarios import Scenarios, held_out_scenarios
-from tailq.rollout.task import _check_features, _params, _parquet
+from tailq.rollout.task import check_features, ego_params, write_parquet
 from tailq.runs import (
     atomic_write_json,
     atomic_write_text,
@@ -401,10 +401,10 @@ def _write(
     title: str,
 ) -> None:
     atomic_write_json(out / "proposal.json", proposal)
-    _parquet(samples, out / "samples.parquet")
+    write_parquet(samples, out / "samples.parquet")
     empty = pd.DataFrame({"failure": pd.Series([], dtype="int32")})
-    _parquet(failures if len(failures) else empty, out / "failures.parquet")
-    _parquet(curve, out / "convergence.parquet")
+    write_parquet(failures if len(failures) else empty, out / "failures.parquet")
+    write_parquet(curve, out / "convergence.parquet")
     atomic_write_json(out / "metrics.json", json_safe(metrics))
     plot_convergence(
         curve,
@@ -507,11 +507,11 @@ def run(cfg: DictConfig) -> Path:
     _check_model(learned, r.variant)
     level = persistence(r, run_dir)
     prepared = load_prepared(learned.summary["dataset"])
-    _check_features(learned, prepared)
+    check_features(learned, prepared)
     sc = held_out_scenarios(prepared, float(r.duration), int(r.scenarios), int(r.seed))
     events = [Event(float(e.start), float(e.duration), float(e.accel)) for e in r.events]
     sc = script_leader(sc, str(r.leader), events)
-    ego_policy = load_ego(str(r.ego), _params(r.ego_params))
+    ego_policy = load_ego(str(r.ego), ego_params(r.ego_params))
     followers = int(r.followers)
     ego = 0 if r.ego_position == "leader" else followers
     platoon = Platoon(
@@ -569,7 +569,7 @@ def run(cfg: DictConfig) -> Path:
         "risk": OmegaConf.to_container(k) | {"shard": None},
         "vehicle_under_test": {
             "class": str(r.ego),
-            "params": _params(r.ego_params),
+            "params": ego_params(r.ego_params),
             "position": str(r.ego_position),
             "vehicle": ego + 1,
         },
@@ -612,7 +612,7 @@ def run(cfg: DictConfig) -> Path:
     title = f"{name}: {str(r.ego).rpartition(':')[2]}, {k.event}, ρ = {platoon.rho:g}"
     with discard_on_failure(out):  # a full disk or Ctrl-C leaves no half-written study
         atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        _parquet(sc.table, out / "scenarios.parquet")
+        write_parquet(sc.table, out / "scenarios.parquet")
         _write(
             out,
             metrics,

@@ -42,7 +42,7 @@ from tailq.runs import (
     provenance,
 )
 
-__all__ = ["ENGINES", "run"]
+__all__ = ["ENGINES", "run", "ego_params", "check_features", "write_parquet"]
 
 ENGINES = {"batched": simulate_batched, "highway_env": simulate_highway}
 
@@ -71,11 +71,12 @@ class Arm:
     sample: np.ndarray | None = None  # (R,)
 
 
-def _params(node) -> dict:
+def ego_params(node) -> dict:
+    """``rollout.ego_params`` as the keyword arguments of the vehicle under test."""
     return {} if node is None else OmegaConf.to_container(node)
 
 
-def _check_features(run: Run, prepared: Prepared) -> None:
+def check_features(run: Run, prepared: Prepared) -> None:
     """The model must take the states the rollout builds: those of the dataset's feature set."""
     names = FEATURE_SETS[prepared.feature_set]
     n_features = run.base.n_features
@@ -90,7 +91,7 @@ def _check_features(run: Run, prepared: Prepared) -> None:
 def _arms(cfg: DictConfig, run: Run, n: int) -> list[Arm]:
     """Every batch of rollouts to simulate."""
     r = cfg.rollout
-    ego = load_ego(str(r.ego), _params(r.ego_params)) if r.ego else None
+    ego = load_ego(str(r.ego), ego_params(r.ego_params)) if r.ego else None
     m = int(r.followers) + (ego is not None)
 
     def platoon(policy) -> list:
@@ -145,7 +146,8 @@ def _arms(cfg: DictConfig, run: Run, n: int) -> list[Arm]:
     return arms
 
 
-def _parquet(frame: pd.DataFrame, path: Path) -> None:
+def write_parquet(frame: pd.DataFrame, path: Path) -> None:
+    """``frame`` as a zstd parquet file, written atomically."""
     buffer = io.BytesIO()
     pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), buffer, compression="zstd")
     atomic_write_bytes(path, buffer.getvalue())
@@ -229,7 +231,7 @@ def run(cfg: DictConfig) -> Path:
     events = [Event(float(e.start), float(e.duration), float(e.accel)) for e in r.events]
     sc = script_leader(sc, str(r.leader), events)
     if r.policy == "model":
-        _check_features(learned, prepared)
+        check_features(learned, prepared)
     arms = _arms(cfg, learned, sc.count)
 
     simulate, results = ENGINES[str(r.engine)], []
@@ -303,7 +305,7 @@ def run(cfg: DictConfig) -> Path:
         else None,
         "vehicle_under_test": {
             "class": str(r.ego),
-            "params": _params(r.ego_params),
+            "params": ego_params(r.ego_params),
             "position": str(r.ego_position),
             "vehicle": ego_position,
             "safety": ego_safety(
@@ -333,10 +335,10 @@ def run(cfg: DictConfig) -> Path:
     out = new_run_dir(cfg.paths.root, "rollout", tag)
     with discard_on_failure(out):  # a full disk or Ctrl-C leaves no half-written rollout
         atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        _parquet(sc.table, out / "scenarios.parquet")
+        write_parquet(sc.table, out / "scenarios.parquet")
         trajectories = concat_rollouts(results)
-        _parquet(trajectories, out / "trajectories.parquet")
-        _parquet(per_rollout, out / "rollout_metrics.parquet")
+        write_parquet(trajectories, out / "trajectories.parquet")
+        write_parquet(per_rollout, out / "rollout_metrics.parquet")
         atomic_write_json(out / "metrics.json", json_safe(metrics))
         figures, formats = out / "figures", figure_formats(cfg.figures)
         for i in range(min(int(r.plot_scenarios), sc.count) if formats else 0):
