@@ -162,6 +162,38 @@ def trained(tmp_path_factory) -> Path:
     return last_output(done)
 
 
+def run_with_variants(trained: Path, tmp_path: Path, fit) -> Path:
+    """A copy of the session's trained run whose ``summary.json`` also holds what
+    ``fit(model, s, a, feature_names)`` returns (e.g. ``{"tail": ...}``), fitted on the
+    validation split of its dataset."""
+    import tailq
+    from tailq.data.dataset import load_prepared
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    summary = json.loads((run / "summary.json").read_text())
+    prepared = load_prepared(summary["dataset"])
+    s, a = (torch.tensor(x, dtype=torch.float32) for x in prepared.arrays("val"))
+    summary.update(fit(tailq.load(run).base, s, a, prepared.feature_names))
+    (run / "summary.json").write_text(json.dumps(summary))
+    return run
+
+
+def fixed_level_rollout(run: Path, root: Path, alpha: float) -> list[str]:
+    """The overrides of a small ``tailq rollout`` of ``run`` at one fixed level, no IDM."""
+    return [
+        f"run={run}",
+        f"paths.root={root}",
+        "rollout.scenarios=2",
+        "rollout.duration=2",
+        "rollout.plot_scenarios=0",
+        "rollout.mode=fixed",
+        f"rollout.alphas=[{alpha}]",
+        "rollout.baseline_idm=false",
+        "progress=false",
+    ]
+
+
 @pytest.fixture(scope="session")
 def scenarios(trained):
     """Twelve 4 s test-split scenarios of :func:`trained`'s dataset."""

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import last_output, norm_cdf, run_cli
+from conftest import fixed_level_rollout, last_output, norm_cdf, run_cli, run_with_variants
 from test_evaluate import make_prepared
 
 import tailq
@@ -317,26 +317,14 @@ def test_features_turn_tracks_into_the_runs_inputs(trained):
 
 
 def test_rollout_drives_with_a_runs_variant(trained, tmp_path):
-    run = tmp_path / "run"
-    shutil.copytree(trained, run)
-    summary = json.loads((run / "summary.json").read_text())
-    prepared = load_prepared(summary["dataset"])
-    s, a = (torch.tensor(x, dtype=torch.float32) for x in prepared.arrays("val"))
-    model = tailq.load(run).base
-    summary["tail"] = fit_tails(model, s, a, 0.01, 0.99, 0.05, 5)
-    summary["calibration"] = fit_calibration(model, s, a, [0.01, 0.5, 0.99], prepared.feature_names)
-    (run / "summary.json").write_text(json.dumps(summary))
-    args = [
-        f"run={run}",
-        f"paths.root={tmp_path}",
-        "rollout.scenarios=2",
-        "rollout.duration=2",
-        "rollout.plot_scenarios=0",
-        "rollout.mode=fixed",
-        "rollout.alphas=[0.999]",
-        "rollout.baseline_idm=false",
-        "progress=false",
-    ]
+    def fit(model, s, a, names):
+        return {
+            "tail": fit_tails(model, s, a, 0.01, 0.99, 0.05, 5),
+            "calibration": fit_calibration(model, s, a, [0.01, 0.5, 0.99], names),
+        }
+
+    run = run_with_variants(trained, tmp_path, fit)
+    args = fixed_level_rollout(run, tmp_path, 0.999)
     out = {
         v: last_output(run_cli("rollout", *args, f"rollout.variant={v}", cwd=tmp_path))
         for v in ("null", "gpd")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import last_output, run_main
+from conftest import fixed_level_rollout, last_output, run_main, run_with_variants
 from test_evaluate import make_prepared
 
 from tailq.models.conditional_tail import (
@@ -288,35 +288,14 @@ def test_bad_tail_options_are_one_line_exit_2(override, line, tmp_path: Path):
 
 
 def test_rollout_drives_with_a_conditional_tail(trained, tmp_path):
-    import shutil
-
     import pandas as pd
 
-    import tailq
-    from tailq.data.dataset import load_prepared
+    def fit(model, s, a, names):
+        tail = fit_conditional_tails(model, s, a, None, "state", "state", 0.01, 0.05, 0.99, 5)
+        return {"tail": tail}
 
-    run = tmp_path / "run"
-    shutil.copytree(trained, run)
-    summary = json.loads((run / "summary.json").read_text())
-    prepared = load_prepared(summary["dataset"])
-    s, a = (torch.tensor(x, dtype=torch.float32) for x in prepared.arrays("val"))
-    model = tailq.load(run).base
-    summary["tail"] = fit_conditional_tails(
-        model, s, a, None, "state", "state", 0.01, 0.05, 0.99, 5
-    )
-    (run / "summary.json").write_text(json.dumps(summary))
-    args = [
-        f"run={run}",
-        f"paths.root={tmp_path}",
-        "rollout.scenarios=2",
-        "rollout.duration=2",
-        "rollout.plot_scenarios=0",
-        "rollout.mode=fixed",
-        "rollout.alphas=[0.9999]",
-        "rollout.baseline_idm=false",
-        "progress=false",
-        "rollout.variant=gpd",
-    ]
+    run = run_with_variants(trained, tmp_path, fit)
+    args = [*fixed_level_rollout(run, tmp_path, 0.9999), "rollout.variant=gpd"]
     out = last_output(run_main("rollout", *args, cwd=tmp_path))
     assert json.loads((out / "metrics.json").read_text())["model"] == "QR+GPD"
     tail = pd.read_parquet(out / "trajectories.parquet")
