@@ -24,8 +24,10 @@ reproduce: install
 	SIZE=$(or $(size),smoke) DATA_ROOT=$(DATA_ROOT) \
 	  TAILQ_REPRODUCE_ROOT=$(or $(TAILQ_REPRODUCE_ROOT),reproduce_outputs) bash scripts/reproduce.sh
 
+# one worker per core (pytest-xdist): the suite is ~1300 independent tests, most of them
+# single-threaded subprocess or training runs
 test: install
-	$(BIN)/pytest
+	$(BIN)/pytest -n auto
 
 lint: install
 	$(BIN)/ruff check tailq tests benchmarks
