@@ -114,8 +114,8 @@ class QuantileFunction(nn.Module):
         # GPDTail's tails, vectorised over levels (a crossing base gets a flat tail)
         above = t_hi + gpd_quantile(excess_share(1 - u, 1 - t.upper, r_hi), xi_hi, sig_hi)
         below = t_lo - gpd_quantile(excess_share(u, t.lower, r_lo), xi_lo, sig_lo)
-        tail = torch.where(u > t.upper, above, below).to(body.dtype)
-        return torch.where((u > t.upper) | (u < t.lower), tail, body)
+        tail = torch.where(u > t.cut_upper, above, below).to(body.dtype)
+        return torch.where((u > t.cut_upper) | (u < t.cut_lower), tail, body)
 
     def forward(self, states: Tensor, levels: Tensor) -> Tensor:
         n, d = states.shape[0], self.n_actions
@@ -382,7 +382,16 @@ def run(cfg: DictConfig) -> Path:
     )
     tail = unbounded(model)
     if isinstance(tail, GPDTail):
-        level_rule += f", and any level below {tail.lower:g} or above {tail.upper:g} (GPD)"
+        beyond = [
+            f"{word} {level:g}"
+            for word, level, gpd in (
+                ("below", tail.lower, tail.cut_lower > 0),
+                ("above", tail.upper, tail.cut_upper < 1),
+            )
+            if gpd  # a side left to the base's own tail is the base's
+        ]
+        if beyond:
+            level_rule += f", and any level {' or '.join(beyond)} (GPD)"
     sidecar = {
         **provenance(),
         "format": fmt,

@@ -487,6 +487,8 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, DictConfig, Path]:
         ("calibrate", {"name": "none"}),
         ("tail.shape", "constant"),
         ("tail.scale", "spread"),
+        ("tail.prior", "none"),
+        ("tail.own", "never"),
     ):
         if OmegaConf.select(saved, key) is None:
             OmegaConf.update(saved, key, value, force_add=True)

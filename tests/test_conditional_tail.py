@@ -40,14 +40,16 @@ def _gpd_excess(p: torch.Tensor, xi: torch.Tensor, sigma: torch.Tensor) -> torch
 
 class Known(torch.nn.Module):
     """The simulated law's exact quantile function: logistic between the edges, GPD(xi(s),
-    sigma(s)) beyond them (so the threshold exceedance rates are exactly 0.05)."""
+    sigma(s)) beyond them (so the threshold exceedance rates are exactly 0.05). Its cdf is
+    the logistic body's everywhere (beyond the edges a lighter tail than the law's: a base
+    whose own tail is wrong), or with ``exact`` the law's."""
 
     kind, fixed_levels, n_actions = "known", None, 1
 
-    def __init__(self, edge: float = EDGE, truth=None) -> None:
+    def __init__(self, edge: float = EDGE, truth=None, exact: bool = False) -> None:
         super().__init__()
         self.w = torch.nn.Parameter(torch.zeros(1))
-        self.edge, self.truth = edge, truth or _truth
+        self.edge, self.truth, self.exact = edge, truth or _truth, exact
 
     def quantiles(self, s, alphas, a_cond=None):
         a = torch.as_tensor(alphas, dtype=torch.float64)[None].expand(len(s), -1)  # (N, L)
@@ -56,10 +58,24 @@ class Known(torch.nn.Module):
     def quantiles_at(self, s, u, a_cond=None):
         return self._q(s, u.double()).to(s.dtype)  # (N, 1)
 
-    def cdf(self, s, a):  # the body's levels: what a tail asks of its base between the edges
-        s = s.double()
+    def cdf(self, s, a):
+        dtype, s, a = s.dtype, s.double(), a.double()
         mu, b = (2 * s[:, 0] - 1)[:, None], (0.3 + 0.2 * s[:, 3])[:, None]
-        return torch.sigmoid((a.double() - mu) / b).to(s.dtype)
+        body = torch.sigmoid((a - mu) / b)
+        if not self.exact:
+            return body.to(dtype)
+        e, t = self.edge, self.truth(s)
+        lo = mu + b * math.log(e / (1 - e))
+        hi = mu - b * math.log(e / (1 - e))
+        (xi_u, sig_u), (xi_l, sig_l) = t["upper"], t["lower"]
+
+        def survival(z, xi, sigma):  # the GPD's share beyond an excess z > 0
+            t = (1 + xi[:, None] * z.clamp_min(0) / sigma[:, None]).clamp_min(0)
+            return t ** (-1 / xi[:, None])
+
+        up = 1 - e * survival(a - hi, xi_u, sig_u)
+        down = e * survival(lo - a, xi_l, sig_l)
+        return torch.where(a > hi, up, torch.where(a < lo, down, body)).to(dtype)
 
     def _q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         s = s.double()
@@ -112,6 +128,10 @@ def test_the_conditional_gpd_recovers_a_known_state_dependent_shape_and_scale(fi
         assert float(np.corrcoef(xi.double().numpy(), xi_true.numpy())[0, 1]) > 0.9
         assert float(((sigma.double() - sigma_true) / sigma_true).abs().mean()) < 0.1, side
         assert rate == pytest.approx(EDGE, rel=0.05)  # the exact law: 5 % beyond each edge
+        # the base's own (logistic) tail is lighter than the law's: the GPD is kept, by far
+        assert params["tails"][side] == "gpd"
+        own = params["choice"][side]["own_tail"]
+        assert own["tail"] == "gpd" and own["gpd_gain"] > 10 * own["gpd_gain_se"] > 0
         assert torch.allclose(
             threshold, base.quantiles(test, [EDGE if side == "lower" else 1 - EDGE])[:, 0, 0]
         )
@@ -330,7 +350,10 @@ def test_a_constant_tail_on_few_exceedances_falls_back_to_the_constant_fit():
     law = Known(EDGE, constant_law)
     s, a = _rows(6000, 3, law)
     groups = np.arange(len(s)) // 20
-    params = fit_conditional_tails(law, s, a, groups, "state", "state", 0.05, 0.25, 0.95, 30)
+    params = fit_conditional_tails(
+        law, s, a, groups, "state", "state", 0.05, 0.25, 0.95, 30, prior=False, own_tail=False
+    )  # the fallback to the constant MLE is what is tested (the base's logistic tail is near
+    # this law's on 100 rows)
     # the upper net did move (steps past the patience) on the fit part, and is set aside
     assert params["dims"][0]["upper"]["steps"] > PATIENCE
     tailed = wrap(law, params)
@@ -353,3 +376,63 @@ def test_a_constant_tail_on_few_exceedances_falls_back_to_the_constant_fit():
         want = thr - excess if side == "lower" else thr + excess
         got = tailed.quantiles(test, [alpha])[:, 0, 0].double()
         assert torch.allclose(got, want, rtol=1e-4), side
+
+
+def test_the_base_s_own_tail_is_kept_where_it_is_the_law():
+    # a base whose cdf is the law's everywhere: beyond the edges no GPD fitted to the
+    # exceedances can beat it, so each side keeps the base's tail, and the tailed model is
+    # the base at every level, through every one of its paths
+    # (at the law's own edges, where a GPD is exact too: a chosen inner threshold's state net,
+    # early-stopped on the rows that compare, can win by its optimism, docs/models.md)
+    law = Known(exact=True)
+    s, a = _rows(60_000, 7, law)
+    params = fit_conditional_tails(
+        law, s, a, np.arange(len(s)) // 20, "state", "state", EDGE, 0.25, 1 - EDGE, 30
+    )
+    assert params["tails"] == {"lower": "base", "upper": "base"}
+    for side in ("lower", "upper"):
+        own = params["choice"][side]["own_tail"]
+        assert own["tail"] == "base" and own["gpd_gain"] <= own["gpd_gain_se"]
+    tailed = wrap(law, params)
+    test, _ = _rows(300, 8, law)
+    levels = [1e-6, 1e-4, 0.02, 0.5, 0.98, 1 - 1e-4, 1 - 1e-6]
+    assert torch.allclose(tailed.quantiles(test, levels), law.quantiles(test, levels))
+    u = torch.full((len(test), 1), 1e-5)
+    at = tailed.quantiles_at(test, u)
+    assert torch.allclose(at, law.quantiles_at(test, u))
+    assert torch.allclose(tailed.cdf(test, at).double(), u.double(), rtol=1e-3)
+    assert tailed.tail_params(test) == {}  # no GPD to check on either side
+    assert all(tailed.predicts(x) for x in levels)
+    # the record alone, not the fit, decides: the same parameters told "gpd" extrapolate
+    gpd = wrap(law, {**params, "tails": {"lower": "gpd", "upper": "gpd"}})
+    assert not torch.allclose(gpd.quantiles(test, [1e-6]), law.quantiles(test, [1e-6]))
+
+
+def test_one_side_left_to_the_base_keeps_the_other_side_s_gpd_monotone_and_continuous(fitted):
+    base, params = fitted
+    tailed = wrap(base, {**params, "tails": {"lower": "base", "upper": "gpd"}})
+    full = wrap(base, params)
+    test, _ = _rows(500, 9)
+    levels = np.concatenate([np.geomspace(1e-7, 0.04, 40), [0.5], 1 - np.geomspace(0.04, 1e-7, 40)])
+    q = tailed.quantiles(test, levels.tolist())[:, :, 0].double()
+    assert bool((q.diff(dim=1) >= 0).all())
+    assert torch.allclose(q[:, :40], base.quantiles(test, levels[:40].tolist())[:, :, 0].double())
+    assert torch.allclose(q[:, 41:], full.quantiles(test, levels[41:].tolist())[:, :, 0].double())
+    assert set(tailed.tail_params(test)) == {(0, "upper")}
+    draws = tailed.sample(test[:50], 2000, generator=torch.Generator().manual_seed(0))
+    assert draws.shape == (50, 2000, 1) and bool(torch.isfinite(draws).all())
+
+
+def test_the_shape_prior_brings_a_small_sample_s_shape_closer_to_the_truth():
+    # 40 exceedances of an exponential tail (xi = 0) a fit, 300 fits: the MLE's shape is
+    # skewed and spread (sd ~ 0.17); the generalized MLE under the geophysical prior is
+    # nearer the truth in mean squared error (Martins & Stedinger 2001, table 2)
+    rng = np.random.default_rng(0)
+    mle, gml = [], []
+    for _ in range(300):
+        z = rng.exponential(1.0, 40)
+        mle.append(fit_gpd(z)[0])
+        gml.append(fit_gpd(z, prior=True)[0])
+    mse_mle, mse_gml = np.mean(np.square(mle)), np.mean(np.square(gml))
+    assert mse_gml < 0.6 * mse_mle
+    assert max(gml) < 0.5 and max(mle) > 0.3  # the prior's support; the MLE's heavy draws

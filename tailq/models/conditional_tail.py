@@ -14,7 +14,14 @@ from torch import Tensor, nn
 
 from tailq.errors import TailqError
 from tailq.models.base import held_out_quantiles, level_index
-from tailq.models.tails import AUTO_MARGIN, XI_RANGE, GPDTail, fit_gpd
+from tailq.models.tails import (
+    AUTO_MARGIN,
+    PRIOR_RANGE,
+    XI_RANGE,
+    GPDTail,
+    fit_gpd,
+    log_shape_prior,
+)
 
 __all__ = [
     "CANDIDATES",
@@ -22,6 +29,7 @@ __all__ = [
     "TailNet",
     "ConditionalGPDTail",
     "gpd_nll",
+    "base_log_density",
     "stop_rows",
     "check_levels",
     "fit_conditional_tails",
@@ -35,6 +43,7 @@ CANDIDATES = ((0.001, 0.01), (0.01, 0.05), (0.05, 0.25))
 STOP_SHARE = 1 / 3  # of the validation vehicles: early stopping and the threshold criterion
 HIDDEN = 16  # units of the tail network's two hidden layers
 STEPS, PATIENCE, LR, WEIGHT_DECAY = 400, 20, 2e-2, 1e-4  # full-batch Adam on the exceedances
+DENSITY_STEP = 1e-3  # m/s^2: the central difference of a base's cdf that gives its density
 
 
 class TailNet(nn.Module):
@@ -45,16 +54,25 @@ class TailNet(nn.Module):
     Raw outputs :math:`r = c + g(\tilde s, \tilde q)` (:math:`g` an MLP, 2 hidden layers of
     :data:`HIDDEN`, its output layer zero at the start so that the net starts at the constant
     fit :math:`c`); a part that is not ``state`` keeps :math:`c` alone. Shape
-    :math:`\xi = \xi_0 + (\xi_1 - \xi_0)\,\mathrm{sigmoid}(r_1)` in ``XI_RANGE``. Scale, with
+    :math:`\xi = \xi_0 + (\xi_1 - \xi_0)\,\mathrm{sigmoid}(r_1)` in ``xi_range``
+    (``XI_RANGE``; ``PRIOR_RANGE`` for a fit under the shape prior). Scale, with
     the base's local spread :math:`d(s)`: ``scale="state"`` puts the orthogonal parameter
     :math:`\nu = \sigma(1 + \xi) = d(s)\,e^{r_0}` (Pasche & Engelke 2024: the Fisher
     information of :math:`(\nu, \xi)` is diagonal, so the two train without fighting),
     ``"spread"`` keeps :math:`\sigma = d(s)\,e^{c_0}` (today's scale).
     """
 
-    def __init__(self, n_in: int, shape: str, scale: str, hidden: int = HIDDEN) -> None:
+    def __init__(
+        self,
+        n_in: int,
+        shape: str,
+        scale: str,
+        hidden: int = HIDDEN,
+        xi_range: Sequence[float] = XI_RANGE,
+    ) -> None:
         super().__init__()
         self.shape, self.scale, self.hidden = shape, scale, int(hidden)
+        self.xi_range = (float(xi_range[0]), float(xi_range[1]))
         self.register_buffer("mean", torch.zeros(n_in))
         self.register_buffer("std", torch.ones(n_in))
         self.const = nn.Parameter(torch.zeros(2))  # raw (log nu or log beta, xi)
@@ -74,7 +92,7 @@ class TailNet(nn.Module):
 
     def start_at(self, xi: float, beta: float) -> None:
         """Set the constants to a constant GPD(xi, beta d(s)) (the network adds 0 at the start)."""
-        lo, hi = XI_RANGE
+        lo, hi = self.xi_range
         frac = min(max((xi - lo) / (hi - lo), 1e-4), 1 - 1e-4)
         log_scale = math.log(beta * (1 + xi)) if self.scale == "state" else math.log(beta)
         with torch.no_grad():
@@ -92,7 +110,7 @@ class TailNet(nn.Module):
     def from_inputs(self, x: Tensor, spread: Tensor) -> tuple[Tensor, Tensor]:
         """Scale (n,) and shape (n,) from standardised inputs ``x`` (n, F + 1)."""
         raw = self.const + self.mask * self.net(x)  # (n, 2)
-        lo, hi = XI_RANGE
+        lo, hi = self.xi_range
         xi = lo + (hi - lo) * torch.sigmoid(raw[:, 1])
         factor = torch.exp(raw[:, 0])
         d = spread.clamp_min(0).to(factor.dtype)
@@ -105,6 +123,7 @@ class TailNet(nn.Module):
             "hidden": self.hidden,
             "shape": self.shape,
             "scale": self.scale,
+            "xi_range": list(self.xi_range),
             "state_dict": {
                 k: v.detach().double().cpu().tolist() for k, v in self.state_dict().items()
             },
@@ -122,6 +141,7 @@ class TailNet(nn.Module):
                 str(params["shape"]),
                 str(params["scale"]),
                 int(params["hidden"]),
+                params.get("xi_range", XI_RANGE),  # runs before the prior: XI_RANGE
             ).double()
             net.load_state_dict(state)
         except (KeyError, TypeError, ValueError, RuntimeError) as err:
@@ -186,6 +206,27 @@ def _log_survival(z: Tensor, sigma: Tensor, xi: Tensor) -> Tensor:
     )
 
 
+@torch.no_grad()
+def base_log_density(model: Any, s: Tensor, a: Tensor, j: int) -> Tensor | None:
+    r"""A base model's log-density :math:`\log f_j(a_j \mid s, a_{<j})` (n,) of rows ``(s,
+    a)``, float64, from a central difference of its :meth:`cdf` over :data:`DENSITY_STEP`
+    (in float64: a float32 cdf near 1 cannot resolve an upper tail's density); None for a
+    model that has no cdf beyond its trained levels (fixed levels, or none at all)."""
+    if model.fixed_levels is not None or not callable(getattr(model, "cdf", None)):
+        return None
+    m = copy.deepcopy(model).double()
+    device = next(iter(m.parameters()), torch.empty(0)).device
+    s, a = s.double().to(device), a.double().to(device)
+    up, down = a.clone(), a.clone()
+    up[:, j] += DENSITY_STEP
+    down[:, j] -= DENSITY_STEP
+    try:
+        mass = m.cdf(s, up)[:, j] - m.cdf(s, down)[:, j]
+    except NotImplementedError:
+        return None
+    return torch.log(mass.double().cpu().clamp_min(1e-300) / (2 * DENSITY_STEP))
+
+
 def stop_rows(groups: np.ndarray | None, n: int, seed: int) -> Tensor:
     """Which of ``n`` rows (bool (n,)) early-stop the tail fits: the rows of a seeded
     :data:`STOP_SHARE` of the vehicles ``groups`` (n,) (every row its own without them), so
@@ -198,16 +239,20 @@ def stop_rows(groups: np.ndarray | None, n: int, seed: int) -> Tensor:
     return torch.from_numpy(stop[inverse.ravel()])
 
 
-def _train_net(net: TailNet, fit: tuple, stop: tuple) -> dict:
+def _train_net(net: TailNet, fit: tuple, stop: tuple, prior: bool) -> dict:
     """Full-batch Adam on the fit part's NLL, keeping the state of the best early-stop NLL
-    (the start, the constant fit, included)."""
+    (the start, the constant fit, included). With ``prior``, the fit part's loss adds
+    :func:`~tailq.models.tails.log_shape_prior` of the shapes averaged over its rows, once
+    (the generalized MLE of a constant shape, as :func:`fit_gpd` with ``prior``)."""
     fit, stop = (
         (net.inputs(s, t), d.to(net.mean.dtype), z.to(net.mean.dtype)) for s, t, d, z in (fit, stop)
     )  # the inputs once: the steps are the cost
 
-    def mean_nll(part: tuple) -> Tensor:
+    def mean_nll(part: tuple, penalised: bool = False) -> Tensor:
         x, d, z = part
-        return gpd_nll(z, *net.from_inputs(x, d)).mean()
+        sigma, xi = net.from_inputs(x, d)
+        value = gpd_nll(z, sigma, xi).mean()
+        return value - log_shape_prior(xi).mean() / len(z) if penalised else value
 
     opt = torch.optim.Adam(net.parameters(), lr=LR, weight_decay=WEIGHT_DECAY)
     with torch.no_grad():
@@ -216,7 +261,7 @@ def _train_net(net: TailNet, fit: tuple, stop: tuple) -> dict:
     while steps < STEPS:
         steps += 1
         opt.zero_grad()
-        loss = mean_nll(fit)
+        loss = mean_nll(fit, prior)
         if not torch.isfinite(loss):
             break
         loss.backward()
@@ -267,6 +312,7 @@ def _fit_side(
     shape: str,
     scale: str,
     seed: int,
+    prior: bool,
 ) -> dict | None:
     """One tail's fit from anchors ``q`` (N, 2, D): the threshold and the inner level's
     quantile. None where the fit part has fewer than two exceedances."""
@@ -277,10 +323,11 @@ def _fit_side(
     fit, held = keep & ~stop, keep & stop
     if int(fit.sum()) < 2 or int(held.sum()) < 1:
         return None
-    xi, beta = fit_gpd((over[fit] / spread[fit]).numpy())
+    xi, beta = fit_gpd((over[fit] / spread[fit]).numpy(), prior)
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        net = TailNet(s.shape[1] + 1, shape, scale)  # float32 steps: the NLL needs no more
+        # float32 steps: the NLL needs no more
+        net = TailNet(s.shape[1] + 1, shape, scale, xi_range=PRIOR_RANGE if prior else XI_RANGE)
     x = torch.cat([s.double(), thr[:, None]], dim=1)[fit]
     net.mean.copy_(x.mean(0))
     net.std.copy_(x.std(0).clamp_min(1e-8))
@@ -292,7 +339,7 @@ def _fit_side(
     const.mask.zero_()
     parts = [(s[m], thr[m], spread[m], over[m]) for m in (fit, held)]
     with torch.enable_grad():
-        trained = _train_net(net, *parts)
+        trained = _train_net(net, *parts, prior)
     net.double()
     const.double()
     return {
@@ -357,6 +404,61 @@ def prefer_state(state: Tensor, constant: Tensor) -> tuple[bool, float, float]:
     return mean > se, mean, se
 
 
+def _censored(fit: dict, s: Tensor, a: Tensor, q: Tensor, out_thr: Tensor, side: str) -> Tensor:
+    r"""-2 x the censored log-likelihood (Diks, Panchenko & van Dijk 2011) of each row (n,)
+    of one dim under a fitted POT tail (its chosen net) on anchors ``q`` (n, 2): beyond the
+    outermost threshold ``out_thr`` (n,), the tail's density :math:`\zeta f(z)`; inside it,
+    :math:`1 - \zeta S(z_{out})`, the tail's probability of not getting there."""
+    sign = -1.0 if side == "lower" else 1.0
+    thr, inn = q[:, 0], q[:, 1]
+    spread = (sign * (thr - inn)).clamp_min(1e-12)  # a crossing base: a degenerate tail
+    sigma, xi = fit["_nets"][fit["parametrisation"]](s, thr, spread)
+    z = sign * (a - thr)
+    log_p = math.log(fit["rate"]) + _log_survival((sign * (out_thr - thr)).clamp_min(0), sigma, xi)
+    density = math.log(fit["rate"]) - gpd_nll(z, sigma, xi)
+    return -2 * torch.where(sign * (a - out_thr) > 0, density, torch.log(-torch.expm1(log_p)))
+
+
+def _own_tail(
+    model: Any,
+    fits: list[dict],
+    s: Tensor,
+    a: Tensor,
+    q: Tensor,
+    stop: Tensor,
+    side: str,
+    level: float,
+) -> dict | None:
+    """Whether one side keeps the base's own law beyond the threshold instead of the chosen
+    GPD ``fits`` (one per dim; ``q`` (N, K, D): the kept candidates' anchors, the outermost
+    first, the chosen one at ``fits[0]["_k"]``): the censored likelihood of every early-stop
+    row, base against GPD, summed over the dims, by :func:`prefer_state` with the base as the
+    simpler model (no parameter fitted to these rows). None for a base without a density
+    beyond its trained levels."""
+    rows = torch.nonzero(stop).ravel()
+    tail_prob = level if side == "lower" else 1 - level  # the base's, beyond its own quantile
+    sign = -1.0 if side == "lower" else 1.0
+    base = torch.zeros(len(rows), dtype=torch.float64)
+    gpd = torch.zeros(len(rows), dtype=torch.float64)
+    for j, fit in enumerate(fits):
+        out_thr = q[rows, 0, j]
+        beyond = sign * (a[rows, j] - out_thr) > 0
+        log_f = base_log_density(model, s[rows[beyond]], a[rows[beyond]], j)
+        if log_f is None:
+            return None
+        base += -2 * math.log1p(-tail_prob)
+        base[beyond] = base[beyond] - 2 * (log_f - math.log1p(-tail_prob))
+        k = fit["_k"]
+        gpd += _censored(fit, s[rows], a[rows, j], q[rows, 2 * k : 2 * k + 2, j], out_thr, side)
+    keep_gpd, gain, se = prefer_state(gpd, base)
+    return {
+        "tail": "gpd" if keep_gpd else "base",
+        "gpd_gain": None if math.isnan(gain) else gain,
+        "gpd_gain_se": None if math.isnan(se) else se,
+        "rows": len(rows),
+    }
+
+
 def _choose(
     fits: list[list[dict]], s: Tensor, a: Tensor, q: Tensor, stop: Tensor, side: str
 ) -> tuple[np.ndarray, list[list[dict]]]:
@@ -401,6 +503,8 @@ def fit_conditional_tails(
     min_exceedances: int,
     seed: int = 0,
     batch: int = 65_536,
+    prior: bool = True,
+    own_tail: bool = True,
 ) -> dict:
     """Conditional GPD tails of ``model`` fitted on held-out rows ``(s, a)`` it never trained
     on (the validation split), split by vehicle ``groups`` into a fit part and an early-stop
@@ -416,6 +520,10 @@ def fit_conditional_tails(
     :func:`prefer_state` finds it better than the constant MLE it started from on those
     held-out rows; else the constant fit (``parametrisation`` in each side's entry): a state
     net on a few hundred exceedances can fit them a little better and extrapolate worse.
+    With ``prior``, every shape is the generalized MLE under
+    :func:`~tailq.models.tails.log_shape_prior`. With ``own_tail``, a side keeps the base's own
+    law beyond the threshold where the chosen GPD does not beat it (:func:`_own_tail`;
+    ``tails`` and ``choice[side]["own_tail"]`` record it).
 
     Returns:
         The parameters :class:`ConditionalGPDTail` takes (JSON-ready).
@@ -432,7 +540,9 @@ def fit_conditional_tails(
         fits, kept = [], []
         for k, (level, _) in enumerate(levels):
             per_dim = [
-                _fit_side(s64, a64, q[:, 2 * k : 2 * k + 2], stop, side, j, shape, scale, seed)
+                _fit_side(
+                    s64, a64, q[:, 2 * k : 2 * k + 2], stop, side, j, shape, scale, seed, prior
+                )
                 for j in range(a.shape[1])
             ]
             enough = all(
@@ -462,10 +572,18 @@ def fit_conditional_tails(
         dev, records = _choose(fits, s64, a64, q[:, cols], stop, side)
         best = int(np.nanargmin(dev)) if np.isfinite(dev).any() else len(kept) - 1
         k = kept[best]
+        for fit in fits[best]:
+            fit["_k"] = best  # its anchors' place in q[:, cols]
+        own = (
+            _own_tail(model, fits[best], s64, a64, q[:, cols], stop, side, levels[kept[0]][0])
+            if own_tail
+            else None
+        )
         sides[side] = {
             "level": levels[k][0],
             "inner": cands[k][1 if side == "lower" else 3],
             "dims": fits[best],
+            "tail": "gpd" if own is None else own["tail"],
         }
         choice[side] = {
             "criterion": "held-out GPD deviance on the early-stop vehicles' exceedances over"
@@ -482,13 +600,24 @@ def fit_conditional_tails(
                 for kk, d, fs, recs in zip(kept, dev.tolist(), fits, records, strict=True)
             ],
             "chosen": levels[k][0],
+            # the base's own law beyond the threshold against the chosen GPD (None: the base
+            # has no density there)
+            "own_tail": None
+            if own is None
+            else {
+                "criterion": "censored log-likelihood of every early-stop row beyond the"
+                " outermost candidate threshold (Diks et al. 2011), the chosen GPD kept only"
+                " where it beats the base's own law by more than one standard error",
+                **own,
+            },
+            "tail": sides[side]["tail"],
         }
     dims = []
     for j in range(a.shape[1]):
         dims.append(
             {
                 side: {
-                    **{k: v for k, v in sides[side]["dims"][j].items() if k != "_nets"},
+                    **{k: v for k, v in sides[side]["dims"][j].items() if not k.startswith("_")},
                     "nominal": (
                         sides[side]["level"] if side == "lower" else 1 - sides[side]["level"]
                     ),
@@ -500,11 +629,13 @@ def fit_conditional_tails(
         "kind": "gpd",
         "shape": shape,
         "scale": scale,
+        "prior": "geophysical" if prior else "none",
         "lower": sides["lower"]["level"],
         "upper": sides["upper"]["level"],
         "inner": sides["lower"]["inner"],
         "inner_lower": sides["lower"]["inner"],
         "inner_upper": sides["upper"]["inner"],
+        "tails": {side: sides[side]["tail"] for side in ("lower", "upper")},
         "choice": choice,
         "split": {
             "stop_share": STOP_SHARE,
@@ -589,6 +720,8 @@ def fit_configured(
             tail.upper,
             int(tail.min_exceedances),
             seed,
+            prior=tail.prior == "geophysical",
+            own_tail=tail.own == "compare",
         )
     params["seconds"] = time.perf_counter() - start  # the tail fit's cost beside training
     return params

@@ -175,6 +175,15 @@ class TailConfig:
     # (the default: 3-15x closer to the oracle at 1e-4 ... 1e-6 in the quick benchmark)
     shape: str = field(default="state", metadata=rule(one_of("constant", "state")))
     scale: str = field(default="state", metadata=rule(one_of("spread", "state")))
+    # a network's shape: its generalized maximum likelihood under Martins & Stedinger's
+    # geophysical Beta prior on xi in [-0.5, 0.5] (geophysical), or the plain MLE in
+    # [-0.5, 1) (none); the light braking tail at 1e-5 in half to a third of the error
+    prior: str = field(default="geophysical", metadata=rule(one_of("geophysical", "none")))
+    # a network's side where the base has a density beyond its trained levels (flows, DGP):
+    # the base's own law kept beyond the threshold unless the GPD beats it on the held-out
+    # rows' censored likelihood by more than one standard error (compare), or always the GPD
+    # (never); summary.json's tail.choice records it
+    own: str = field(default="compare", metadata=rule(one_of("compare", "never")))
     # physical limits [lo, hi] per action dim (m/s^2; null: none on that side) that no
     # quantile, tailed or not, crosses (capped at); null: the train split's extremes where an
     # atom of rows sits on them (tailq.models.bounds.detect_bounds); []: none
