@@ -30,6 +30,7 @@ __all__ = [
     "ConditionalGPDTail",
     "gpd_nll",
     "base_log_density",
+    "far_calibration",
     "stop_rows",
     "check_levels",
     "fit_conditional_tails",
@@ -419,6 +420,30 @@ def _censored(fit: dict, s: Tensor, a: Tensor, q: Tensor, out_thr: Tensor, side:
     return -2 * torch.where(sign * (a - out_thr) > 0, density, torch.log(-torch.expm1(log_p)))
 
 
+def far_calibration(a: Tensor, far_q: Tensor, side: str, far: float) -> list[dict]:
+    """Per action dim, whether a base's own quantile one decade beyond the outermost
+    threshold, ``far_q`` (N, D) at tail probability ``far``, leaves that share of the held-out
+    rows ``a`` (N, D) beyond it: the exact binomial (Clopper-Pearson) 95 % interval of the
+    share beyond holds ``far`` (the evidence evaluate shows on the test split, here on rows
+    the base never trained on).
+
+    Example:
+        >>> a = torch.linspace(0, 1, 10_001)[:, None]
+        >>> [d["calibrated"] for d in far_calibration(a, torch.full((10_001, 1), 0.001),
+        ...                                           "lower", 1e-3)]
+        [True]
+    """
+    from tailq.evaluation.exceedance import clopper_pearson
+
+    sign = -1.0 if side == "lower" else 1.0
+    out = []
+    for j in range(a.shape[1]):
+        k = int((sign * (a[:, j] - far_q[:, j].to(a.dtype)) > 0).sum())
+        lo, hi = (float(x) for x in clopper_pearson(k, len(a)))
+        out.append({"beyond": k, "rows": len(a), "ci": [lo, hi], "calibrated": lo <= far <= hi})
+    return out
+
+
 def _own_tail(
     model: Any,
     fits: list[dict],
@@ -428,13 +453,21 @@ def _own_tail(
     stop: Tensor,
     side: str,
     level: float,
+    far_q: Tensor | None,
 ) -> dict | None:
     """Whether one side keeps the base's own law beyond the threshold instead of the chosen
     GPD ``fits`` (one per dim; ``q`` (N, K, D): the kept candidates' anchors, the outermost
-    first, the chosen one at ``fits[0]["_k"]``): the censored likelihood of every early-stop
-    row, base against GPD, summed over the dims, by :func:`prefer_state` with the base as the
-    simpler model (no parameter fitted to these rows). None for a base without a density
-    beyond its trained levels."""
+    first, the chosen one at ``fits[0]["_k"]``): only where (1) the censored likelihood of
+    every early-stop row, summed over the dims, is the base's at least as high as the GPD's
+    (the lower deviance, as between thresholds: the full benchmark found a one-standard-error
+    preference for the base keeping a flow's too light tail on a heavy truth), and (2) the
+    base's quantile a decade further out,
+    ``far_q`` (N, D), is calibrated on every held-out row (:func:`far_calibration`): a few
+    dozen rows beyond the threshold cannot tell a tail that bends off a decade later, the
+    share beyond the next decade's quantile can. None for a base without a density beyond
+    its trained levels."""
+    if far_q is None:
+        return None
     rows = torch.nonzero(stop).ravel()
     tail_prob = level if side == "lower" else 1 - level  # the base's, beyond its own quantile
     sign = -1.0 if side == "lower" else 1.0
@@ -450,12 +483,17 @@ def _own_tail(
         base[beyond] = base[beyond] - 2 * (log_f - math.log1p(-tail_prob))
         k = fit["_k"]
         gpd += _censored(fit, s[rows], a[rows, j], q[rows, 2 * k : 2 * k + 2, j], out_thr, side)
-    keep_gpd, gain, se = prefer_state(gpd, base)
+    finite, gain, se = prefer_state(gpd, base)  # the gain's mean and standard error
+    keep_gpd = finite if math.isnan(gain) else gain > 0
+    far = tail_prob / 10
+    calibration = far_calibration(a, far_q, side, far)
+    calibrated = all(c["calibrated"] for c in calibration)
     return {
-        "tail": "gpd" if keep_gpd else "base",
+        "tail": "gpd" if keep_gpd or not calibrated else "base",
         "gpd_gain": None if math.isnan(gain) else gain,
         "gpd_gain_se": None if math.isnan(se) else se,
         "rows": len(rows),
+        "far": {"level": far if side == "lower" else 1 - far, "dims": calibration},
     }
 
 
@@ -536,7 +574,13 @@ def fit_conditional_tails(
     choice: dict[str, dict] = {}
     for side in ("lower", "upper"):
         levels = [(c[0], c[1]) if side == "lower" else (c[2], 1 - c[3]) for c in cands]
-        q = held_out_quantiles(model, s, a, [x for pair in levels for x in pair], batch)
+        # a decade beyond each threshold: the base's own tail's calibration check
+        far = (
+            [lv / 10 if side == "lower" else 1 - (1 - lv) / 10 for lv, _ in levels]
+            if own_tail and model.fixed_levels is None
+            else []
+        )
+        q = held_out_quantiles(model, s, a, [x for pair in levels for x in pair] + far, batch)
         fits, kept = [], []
         for k, (level, _) in enumerate(levels):
             per_dim = [
@@ -575,7 +619,17 @@ def fit_conditional_tails(
         for fit in fits[best]:
             fit["_k"] = best  # its anchors' place in q[:, cols]
         own = (
-            _own_tail(model, fits[best], s64, a64, q[:, cols], stop, side, levels[kept[0]][0])
+            _own_tail(
+                model,
+                fits[best],
+                s64,
+                a64,
+                q[:, cols],
+                stop,
+                side,
+                levels[kept[0]][0],
+                q[:, 2 * len(levels) + kept[0]] if far else None,
+            )
             if own_tail
             else None
         )
@@ -606,8 +660,9 @@ def fit_conditional_tails(
             if own is None
             else {
                 "criterion": "censored log-likelihood of every early-stop row beyond the"
-                " outermost candidate threshold (Diks et al. 2011), the chosen GPD kept only"
-                " where it beats the base's own law by more than one standard error",
+                " outermost candidate threshold (Diks et al. 2011), the chosen GPD kept where"
+                " it is higher than the base's own law's, or where the base's quantile a"
+                " decade further out is off on the held-out rows (its exact 95 % interval)",
                 **own,
             },
             "tail": sides[side]["tail"],

@@ -180,9 +180,9 @@ class TailConfig:
     # [-0.5, 1) (none); the light braking tail at 1e-5 in half to a third of the error
     prior: str = field(default="geophysical", metadata=rule(one_of("geophysical", "none")))
     # a network's side where the base has a density beyond its trained levels (flows, DGP):
-    # the base's own law kept beyond the threshold unless the GPD beats it on the held-out
-    # rows' censored likelihood by more than one standard error (compare), or always the GPD
-    # (never); summary.json's tail.choice records it
+    # the base's own law kept beyond the threshold where the GPD does not beat it on the
+    # held-out rows' censored likelihood and the base's quantile a decade further out is
+    # calibrated there (compare), or always the GPD (never); summary.json's tail.choice
     own: str = field(default="compare", metadata=rule(one_of("compare", "never")))
     # physical limits [lo, hi] per action dim (m/s^2; null: none on that side) that no
     # quantile, tailed or not, crosses (capped at); null: the train split's extremes where an

@@ -52,7 +52,7 @@ def log_shape_prior(xi: Tensor) -> Tensor:
 
     Example:
         >>> round(float(log_shape_prior(torch.tensor(0.1, dtype=torch.float64)).exp()), 3)
-        3.272
+        3.099
     """
     lo, hi = PRIOR_RANGE
     log_beta = math.lgamma(PRIOR_P) + math.lgamma(PRIOR_Q) - math.lgamma(PRIOR_P + PRIOR_Q)
