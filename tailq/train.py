@@ -812,6 +812,13 @@ def _train_into(
             + "; the tails extrapolate from these",
             flush=True,
         )
+    own = [k for k, v in ((summary["tail"] or {}).get("tails") or {}).items() if v == "base"]
+    if own:
+        print(
+            f"note: tail=gpd: the {' and '.join(own)} tail beyond the threshold is the model's"
+            " own (no worse than the GPD on the held-out rows; summary.json tail.choice)",
+            flush=True,
+        )
     atomic_write_json(run_dir / "summary.json", summary)
     console().print(
         f"{summary['name']} on {prepared.feature_set}: best epoch"

@@ -452,3 +452,15 @@ def test_the_shape_prior_brings_a_small_sample_s_shape_closer_to_the_truth():
     mse_mle, mse_gml = np.mean(np.square(mle)), np.mean(np.square(gml))
     assert mse_gml < 0.6 * mse_mle
     assert max(gml) < 0.5 and max(mle) > 0.3  # the prior's support; the MLE's heavy draws
+
+
+def test_the_decade_check_flags_a_base_whose_far_quantile_leaves_twice_its_share():
+    from tailq.models.conditional_tail import far_calibration
+
+    a = torch.linspace(0, 1, 100_001, dtype=torch.float64)[:, None]  # uniform shares
+    right, wrong = (torch.full((len(a), 1), x, dtype=torch.float64) for x in (1e-3, 2e-3))
+    assert far_calibration(a, right, "lower", 1e-3)[0]["calibrated"]
+    (bad,) = far_calibration(a, wrong, "lower", 1e-3)
+    assert not bad["calibrated"] and bad["beyond"] == 200 and bad["ci"][0] > 1e-3
+    (up,) = far_calibration(a, 1 - wrong, "upper", 1e-3)
+    assert not up["calibrated"] and up["beyond"] == 200

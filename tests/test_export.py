@@ -212,8 +212,8 @@ def test_cli_bad_settings_are_one_line(tmp_path, override, key):
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
-@pytest.mark.parametrize("d", [1, 2])
-def test_conditional_gpd_tail_is_exported(fmt, d):
+@pytest.mark.parametrize(("d", "own"), [(1, None), (2, None), (1, "lower")])
+def test_conditional_gpd_tail_is_exported(fmt, d, own):
     from tailq.models.conditional_tail import ConditionalGPDTail, TailNet
 
     base = _model("AQF-nlsq", d)
@@ -228,6 +228,8 @@ def test_conditional_gpd_tail_is_exported(fmt, d):
         net.start_at(xi, beta)
         sides[side] = {"xi": xi, "beta": beta, "rate": rate, "net": net.to_json()}
     params = {"kind": "gpd", "lower": 0.05, "inner": 0.25, "upper": 0.95, "dims": [sides] * d}
+    if own is not None:  # one side left to the base's own tail: the export reads the base there
+        params["tails"] = {"lower": "gpd", "upper": "gpd", own: "base"}
     model = ConditionalGPDTail(base, params).eval()
     s = _states(64, f)
     xi = model.tail_params(torch.from_numpy(s))[(0, "upper")][2]
@@ -236,3 +238,5 @@ def test_conditional_gpd_tail_is_exported(fmt, d):
     got = load_exported(fmt, export_model(model, fmt, f))(s, levels)
     want = _expected(model, s, levels.astype(np.float64).tolist())
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    if own is not None:  # there, exactly the base's quantiles
+        np.testing.assert_allclose(got[:, :1], _expected(base, s, [1e-5]), rtol=1e-5, atol=1e-5)
