@@ -487,6 +487,8 @@ def _resume_config(cfg: DictConfig) -> tuple[DictConfig, DictConfig, Path]:
         ("calibrate", {"name": "none"}),
         ("tail.shape", "constant"),
         ("tail.scale", "spread"),
+        ("tail.prior", "none"),
+        ("tail.own", "never"),
     ):
         if OmegaConf.select(saved, key) is None:
             OmegaConf.update(saved, key, value, force_add=True)
@@ -808,6 +810,13 @@ def _train_into(
                 for key, side in sides.items()
             )
             + "; the tails extrapolate from these",
+            flush=True,
+        )
+    own = [k for k, v in ((summary["tail"] or {}).get("tails") or {}).items() if v == "base"]
+    if own:
+        print(
+            f"note: tail=gpd: the {' and '.join(own)} tail beyond the threshold is the model's"
+            " own (no worse than the GPD on the held-out rows; summary.json tail.choice)",
             flush=True,
         )
     atomic_write_json(run_dir / "summary.json", summary)
