@@ -15,12 +15,14 @@ from test_evaluate import make_prepared
 from tailq.models.conditional_tail import (
     PATIENCE,
     ConditionalGPDTail,
+    TailNet,
+    _train_net,
     fit_conditional_tails,
     prefer_state,
     stop_rows,
     wrap,
 )
-from tailq.models.tails import fit_gpd
+from tailq.models.tails import PRIOR_RANGE, XI_RANGE, fit_gpd
 
 EDGE = 0.05  # the law's tails are exactly GPD beyond its 0.05 / 0.95 quantiles
 
@@ -464,3 +466,21 @@ def test_the_decade_check_flags_a_base_whose_far_quantile_leaves_twice_its_share
     assert not bad["calibrated"] and bad["beyond"] == 200 and bad["ci"][0] > 1e-3
     (up,) = far_calibration(a, 1 - wrong, "upper", 1e-3)
     assert not up["calibrated"] and up["beyond"] == 200
+
+
+@pytest.mark.parametrize("prior", [True, False])
+def test_the_tail_nets_loss_has_the_shape_fit_of_fit_gpd(prior):
+    # A constant net trained on 40 exceedances of a light tail (xi = -0.4) ends where fit_gpd
+    # does: at the generalized MLE under the shape prior (pulled towards 0.1), or at the MLE.
+    rng = np.random.default_rng(3)
+    z = 0.5 * ((1 - rng.random(40)) ** 0.4 - 1) / -0.4
+    s = torch.from_numpy(rng.normal(size=(40, 2)))
+    part = (s, torch.zeros(40, dtype=torch.float64), torch.ones(40, dtype=torch.float64))
+    part += (torch.from_numpy(z),)
+    net = TailNet(3, "constant", "spread", xi_range=PRIOR_RANGE if prior else XI_RANGE).double()
+    net.start_at(0.3, 1.0)
+    _train_net(net, part, part, prior)
+    with torch.no_grad():
+        xi = float(net(*part[:3])[1].mean())
+    assert xi == pytest.approx(fit_gpd(z, prior)[0], abs=0.04)
+    assert (xi > -0.2) == prior  # the prior's pull is the difference, not noise
