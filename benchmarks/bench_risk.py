@@ -38,30 +38,59 @@ def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
     return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start
 
 
+# the risk.* settings that change plain Monte Carlo's estimate (the others tune the proposal)
+PLAIN_KEYS = ("risk.event=", "risk.threshold=")
+
+
 def _fmt(x: float | None, f: str = "{:.3g}") -> str:
     return "-" if x is None else f.format(x)
 
 
+def reference(
+    run_dir: Path, tmp: Path, common: list[str], plain: int, path: Path | None
+) -> tuple[dict, float, bool]:
+    """The plain Monte Carlo estimate of the check's p (and its seconds): read from ``path``
+    where it holds one of the same run, rollout configuration, event and size, else computed
+    (beside a small IS run that ``tailq risk`` needs first) and saved there, so that later
+    studies do not recompute it. The last item says whether it was read."""
+    same = [o for o in common if not o.startswith("risk.") or o.startswith(PLAIN_KEYS)]
+    key = {"run": str(Path(run_dir).resolve()), "overrides": same, "plain": plain}
+    if path is not None and path.exists():
+        saved = json.loads(path.read_text())
+        if saved["key"] == key:
+            return saved["plain_mc"], saved["seconds"], True
+    ref, took = _risk(
+        run_dir, tmp, [*common, f"risk.plain={plain}", "risk.rollouts=2", "risk.cover=false"]
+    )
+    if path is not None:
+        path.write_text(
+            json.dumps({"key": key, "plain_mc": ref["plain_mc"], "seconds": took}, indent=1)
+        )
+    return ref["plain_mc"], took, False
+
+
 def unbiased(
-    run_dir: Path, tmp: Path, common: list[str], plain: int, seeds: int, rollouts: int
+    run_dir: Path,
+    tmp: Path,
+    common: list[str],
+    plain: int,
+    seeds: int,
+    rollouts: int,
+    ref_path: Path | None = None,
 ) -> list[str]:
     """IS CIs over seeds against one plain Monte Carlo estimate of the same p."""
-    ref, took = _risk(run_dir, tmp, [*common, f"risk.plain={plain}", f"risk.rollouts={rollouts}"])
-    mc = ref["plain_mc"]
+    mc, took, read = reference(run_dir, tmp, common, plain, ref_path)
     lines = [
-        f"Plain Monte Carlo: {mc['rollouts']:.0f} rollouts, p = {_fmt(mc['estimate'])}"
-        f" [{_fmt(mc['ci'][0])}, {_fmt(mc['ci'][1])}] ({took:.0f} s with seed 0's IS).",
+        f"Plain Monte Carlo: {mc['rollouts']:.0f} rollouts, {mc['event_rollouts']} events,"
+        f" p = {_fmt(mc['estimate'])} [{_fmt(mc['ci'][0])}, {_fmt(mc['ci'][1])}]"
+        f" ({took:.0f} s; {'read from ' + str(ref_path) if read else 'computed'}).",
         "",
         "| seed | IS estimate | 95 % CI | rel. half-width | ESS | rollouts | covers plain |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     covered, wall = 0, 0.0
     for seed in range(seeds):
-        m, t = (
-            (ref, 0.0)
-            if seed == 0
-            else _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
-        )
+        m, t = _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
         wall += t
         hit = m["ci"][0] <= mc["estimate"] <= m["ci"][1]
         covered += hit
@@ -158,7 +187,7 @@ def main(a: argparse.Namespace) -> str:
         ]
         first = next(iter(runs.values()))
         if "unbiased" in a.parts:
-            lines += unbiased(first, tmp, check, a.plain, a.seeds, a.rollouts_check)
+            lines += unbiased(first, tmp, check, a.plain, a.seeds, a.rollouts_check, a.reference)
         if "efficiency" not in a.parts:
             return "\n".join(lines)
         lines += [
@@ -208,6 +237,9 @@ if __name__ == "__main__":
     p.add_argument("--ttc", type=float, default=12.0)  # s; p ≈ 2e-3 at ρ = 0.9 in 4 s
     p.add_argument("--plain", type=int, default=20000)  # plain MC rollouts per scenario
     p.add_argument("--rollouts-check", type=int, default=500)
+    # the plain Monte Carlo reference of the check, read from here if it holds one of the
+    # same run and configuration, else computed and written here
+    p.add_argument("--reference", type=Path)
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--start", type=float, default=-1.0)  # the collisions' stressed first stage
     p.add_argument("--per-scenario", action="store_true")  # risk.pool=false

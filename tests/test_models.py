@@ -200,6 +200,29 @@ def test_qr_levels_are_independent():
         assert p.grad[2].abs().sum() > 0 and (others == 0).all()
 
 
+@pytest.mark.parametrize("case", ["qr-1d", "qr-2d"])
+def test_qr_inference_in_blocks_gives_the_same_numbers(case: str):
+    """Without autograd the stacked MLP goes through its rows in blocks with in-place ReLUs
+    (the rollouts' hot path); quantiles_at, quantiles and the networks themselves must give
+    exactly what the one pass with autograd gives, at a row count that is no multiple of
+    the block."""
+    from tailq.models.nets import INFERENCE_ROWS
+
+    model, _, _ = make(case)
+    n = 2 * INFERENCE_ROWS + 37
+    g = torch.Generator().manual_seed(1)
+    s, a = draw(n, model.n_actions, g)
+    u = torch.rand(n, model.n_actions, generator=g)
+    x = torch.randn(n, n_features(model.n_actions), generator=g)
+    with torch.no_grad():
+        fast = (model.quantiles_at(s, u, a), model.quantiles(s, ALPHAS, a), model.nets[0](x))
+    with torch.enable_grad():
+        one = (model.quantiles_at(s, u, a), model.quantiles(s, ALPHAS, a), model.nets[0](x))
+    assert one[2].requires_grad  # the one pass ran with autograd
+    for f, o in zip(fast, one, strict=True):
+        assert torch.equal(f, o.detach())
+
+
 def test_qr_level_state_round_trip():
     model, s, _ = make("qr-2d")
     kind, d, hparams = CASES["qr-2d"]

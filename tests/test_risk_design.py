@@ -10,10 +10,11 @@ import pytest
 from conftest import FIXTURES, run_cli
 from test_risk import TINY_STUDY, _path
 
-from tailq.risk.design import design_point, flatten, unflatten
+from tailq.risk.design import cover_masks, design_point, flatten, prune, scaled, unflatten
 from tailq.risk.estimate import estimate
 from tailq.risk.proposal import Proposal, log_weights, mixture_log_weights
-from tailq.risk.sampler import MeanPath
+from tailq.risk.sampler import Batch, MeanPath
+from tailq.risk.tuning import mixture_update
 from tailq.rollout.processes import LevelProcess
 
 ROOT = FIXTURES.parent.parent
@@ -221,3 +222,121 @@ def test_bad_design_settings_are_one_line_exit_2(override, message, tmp_path):
     )
     assert proc.returncode == 2, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr
+
+
+def _mixture_sample(mix: Proposal, n: int, seed: int, event) -> tuple[np.ndarray, np.ndarray]:
+    """n rollouts of scenario 0 of the toy from a mixture: the event and the exact mixture
+    log weights from the sufficient statistics."""
+    rng = np.random.default_rng(seed)
+    shift = mix.shift(np.zeros(n, np.int64), K, rng)
+    process = LevelProcess(np.full(n, 0.5), 0.0, 0.0, int(rng.integers(2**32)), shift=shift)
+    _path(process, n, K)
+    stats = (
+        process.x_u0[:, None],
+        process.x_eta[:, None],
+        process.eps_sum[:, None],
+        process.eps_count[:, None],
+    )
+    log_w = mixture_log_weights(mix, np.zeros(n, np.int64), np.array([True]), *stats)
+    return event(process.x_u0, process.eps_sum), log_w
+
+
+def test_covering_searches_find_each_failure_point_and_the_scaled_mixture_is_exact():
+    """Three windows (4, 3 and 2 draws of ε); the event: window 0's sum ≥ 10 or window 2's ≥ 7,
+    two failure points of nearly equal cost (12.5, 12.25). The covering searches (per
+    window pair) find both; their mixture, each point also at 0.8 of its shift, estimates
+    p = 1 − (1 − Φ̄(10 / 2)) (1 − Φ̄(7 / √2)) with exact weights."""
+    w_n, c0, c2 = 3, 10.0, 7.0
+    rel, learned = RELEVANT, np.array([True])
+
+    def mean_paths(theta: np.ndarray, scenario: np.ndarray):
+        proposal = unflatten(theta, 1, w_n)
+        shift = proposal.shift(np.arange(len(scenario)), K, np.random.default_rng(0))
+        process = MeanPath(np.full(len(scenario), 0.5), 0.0, 0.0, 0, shift=shift)
+        _path(process, len(scenario), K)
+        sev = np.minimum(c0 - process.eps_sum[:, 0], c2 - process.eps_sum[:, 2])
+        return sev, sev <= 0, process.log_ratio.copy()
+
+    masks = cover_masks(1, w_n, rel, learned)
+    assert masks.astype(int).tolist() == [[1, 0, 1, 1, 0], [0, 0, 0, 1, 1], [0, 0, 0, 0, 1]]
+    tuned = design_point(
+        mean_paths,
+        len(masks),
+        1,
+        w_n,
+        K,
+        candidates=8,
+        rounds=2,
+        bisections=12,
+        refine=3,
+        elite=0.25,
+        max_shift=4.0,
+        relevant=rel,
+        learned=learned,
+        start=Proposal.naturalistic(len(masks), 1, w_n),
+        seed=0,
+        masks=masks,
+    )
+    assert tuned.cost == pytest.approx([c0**2 / 8, c2**2 / 4, c2**2 / 4], rel=0.03)
+    theta = flatten(tuned.proposal)
+    assert not theta[0, 3:].any() and not theta[1:, :4].any()  # each in its own shifts
+    theta, kept = prune(theta[None], np.array([tuned.cost]), 6.0)
+    assert kept.all()
+    theta = scaled(theta, [0.8, 1.0])[0]  # (6, P)
+    mix = Proposal(*vars(unflatten(theta, 1, w_n, 0.1)).values())
+    mix.components = len(theta)
+    n = 8000
+
+    def event(_, sums):
+        return (sums[:, 0] >= c0) | (sums[:, 2] >= c2)
+
+    hit, log_w = _mixture_sample(mix, n, 3, event)
+    y = np.where(hit, np.exp(log_w), 0.0)
+    truth = 1 - (1 - _tail(c0 / 2)) * (1 - _tail(c2 / math.sqrt(2)))
+    sd = y.std(ddof=1) / np.sqrt(n)
+    assert abs(y.mean() - truth) < 4 * sd and 1.96 * sd / truth < 0.1, (y.mean(), truth, sd)
+
+
+def test_the_refit_moves_a_component_to_the_conditional_mean_given_the_event():
+    """P(u_0 + ε_1 + … + ε_9 ≥ c): given the event every innovation has the mean
+    φ(β) / Φ̄(β) / √10, β = c / √10 (1.275 at c = 12), a little beyond the design point's
+    c / 10; one refit step from the design point lands there (the weights make it the
+    naturalistic law's conditional mean, not the proposal's, 1.45). A second component that
+    sees no event keeps its mean."""
+    c, n = 12.0, 40000
+    theta = np.array([[c / K, 0.0, c / K, c / K], [-1.0, 0.0, -1.0, -1.0]])
+    mix = Proposal(*vars(unflatten(theta, 1, W, 0.1)).values())
+    mix.components = 2
+    rng = np.random.default_rng(8)
+    shift = mix.shift(np.zeros(n, np.int64), K, rng)
+    process = LevelProcess(np.full(n, 0.5), 0.0, 0.0, 9, shift=shift)
+    _path(process, n, K)
+    hit = process.x_u0 + process.eps_sum.sum(axis=1) >= c
+    stats = (
+        process.x_u0[:, None],
+        process.x_eta[:, None],
+        process.eps_sum[:, None],
+        process.eps_count[:, None],
+    )
+    batch = Batch(
+        scenario=np.zeros(n, np.int64),
+        log_w=mixture_log_weights(mix, np.zeros(n, np.int64), np.array([True]), *stats),
+        severity=np.zeros(n),
+        event=hit,
+        log_density=np.zeros(n),
+        x_u0=stats[0],
+        x_eta=stats[1],
+        eps_sum=stats[2],
+        eps_count=stats[3],
+        levels=np.empty(0),
+        rollouts=None,
+        event_level=0.0,
+    )
+    new, ess = mixture_update(mix, batch, RELEVANT, np.array([True]), 4.0, 10.0)
+    beta = c / math.sqrt(K)
+    truth = math.exp(-0.5 * beta**2) / math.sqrt(2 * math.pi) / _tail(beta) / math.sqrt(K)
+    moved = flatten(new)[0]
+    np.testing.assert_allclose(moved[[0, 2, 3]], truth, atol=0.03)
+    assert moved[1] == 0.0 and ess[0] > 1000 and ess[1] < 10
+    np.testing.assert_array_equal(flatten(new)[1], theta[1])  # no event: kept
+    assert new.components == 2 and new.defensive == 0.1

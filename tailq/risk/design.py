@@ -9,7 +9,7 @@ import numpy as np
 from tailq.risk.proposal import Proposal
 from tailq.risk.tuning import Tuned
 
-__all__ = ["design_point", "flatten", "unflatten"]
+__all__ = ["cover_masks", "describe", "design_point", "flatten", "prune", "scaled", "unflatten"]
 
 # The directions' spread around the centre, per free coordinate × √(free coordinates): the
 # first round's, and its floor (the search keeps exploring a little)
@@ -41,6 +41,33 @@ def _mask(m: int, windows: int, relevant: dict[str, bool], learned: np.ndarray) 
     """(M (2 + W),) the shifts that may move: learned positions, innovations that move levels."""
     u0, eta, eps = (learned & relevant[key] for key in ("u0", "eta", "eps"))  # (M,) each
     return np.concatenate([u0, eta, np.repeat(eps, windows)])
+
+
+def cover_masks(m: int, windows: int, relevant: dict[str, bool], learned: np.ndarray) -> np.ndarray:
+    """(K, M (2 + W)) the free shifts of the covering searches: per learned driver k and
+    window j, its ε in windows j and j + 1 (a push that sets in within window j; with its
+    u_0 at j = 0, the start), each with its η (a constant offset belongs to every time).
+    Searches whose shifts do not move the levels (no relevant innovation), or that repeat
+    another's, are left out.
+
+    Example:
+        >>> rel = {"u0": True, "eta": False, "eps": True}
+        >>> cover_masks(2, 3, rel, np.array([False, True])).astype(int)[:, [1, 7, 8, 9]].tolist()
+        [[1, 1, 1, 0], [0, 0, 1, 1], [0, 0, 0, 1]]
+    """
+    full = _mask(m, windows, relevant, learned).reshape(1, -1)  # (1, P)
+    rows = []
+    for k in np.flatnonzero(learned):
+        for j in range(windows):
+            row = np.zeros(full.shape[1], dtype=bool)
+            row[[m + k] + ([k] if j == 0 else [])] = True  # η; u_0 with the first window
+            row[2 * m + k * windows + j : 2 * m + k * windows + min(j + 2, windows)] = True
+            rows.append(row)
+    masks = np.array(rows).reshape(-1, full.shape[1]) & full
+    # a search that moves no level, or one that only repeats another's, is left out
+    moving = masks[:, list(range(m)) + list(range(2 * m, masks.shape[1]))].any(axis=1)
+    _, first = np.unique(masks[moving], axis=0, return_index=True)
+    return masks[moving][np.sort(first)]
 
 
 def _counts(m: int, windows: int, steps: int) -> np.ndarray:
@@ -84,20 +111,40 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 def _directions(
     run: Callable, y0: np.ndarray, rows: np.ndarray, mask: np.ndarray, root: np.ndarray
-) -> np.ndarray:
+) -> tuple[np.ndarray, int]:
     """(n, len(TURNS), P) unit directions: each point y0 (n, P) turned toward the steepest
-    descent of the severity, whose gradient is taken by forward differences just short of
-    the point (the event side of a bisection, where a collision may have cut the path)."""
-    free = np.flatnonzero(mask)
+    descent of the severity, whose gradient over its row's free shifts ``mask`` (n, P) is
+    taken by forward differences just short of the point (the event side of a bisection,
+    where a collision may have cut the path); and the mean paths that took."""
     base = 0.97 * y0
-    pts = np.repeat(base[:, None], 1 + len(free), axis=1)  # (n, 1 + F, P)
-    pts[:, 1 + np.arange(len(free)), free] += STEP
-    sev, _, _ = run((pts / root).reshape(-1, len(mask)), np.repeat(rows, 1 + len(free)))
-    sev = sev.reshape(len(rows), 1 + len(free))
+    row, coord = np.nonzero(mask)  # one difference per (row, free shift)
+    pts = np.concatenate([base, base[row]])  # (n + D, P)
+    pts[len(rows) + np.arange(len(row)), coord] += STEP
+    sev, _, _ = run(pts / root, np.concatenate([rows, rows[row]]))
     grad = np.zeros_like(y0)
-    grad[:, free] = (sev[:, 1:] - sev[:, :1]) / STEP
+    grad[row, coord] = (sev[len(rows) :] - sev[row]) / STEP
     turns = np.asarray(TURNS)[None, :, None]
-    return _unit((1 - turns) * _unit(y0)[:, None] + turns * _unit(-grad)[:, None])
+    return _unit((1 - turns) * _unit(y0)[:, None] + turns * _unit(-grad)[:, None]), len(pts)
+
+
+def describe(mask: np.ndarray, m: int, windows: int) -> str:
+    """What a search's free shifts (P,) are, per platoon position (0-based, front first).
+
+    Example:
+        >>> describe(np.array([0, 1, 0, 0, 0, 0, 0, 1, 1, 0], bool), 2, 3)
+        'position 1: u0, eps windows 0-1'
+    """
+    parts = []
+    for k in range(m):
+        names = [n for n, i in (("u0", k), ("eta", m + k)) if mask[i]]
+        win = np.flatnonzero(mask[2 * m + k * windows : 2 * m + (k + 1) * windows])
+        if len(win):
+            names.append(
+                f"eps windows {win[0]}-{win[-1]}" if len(win) > 1 else f"eps window {win[0]}"
+            )
+        if names:
+            parts.append(f"position {k}: " + ", ".join(names))
+    return "; ".join(parts)
 
 
 def design_point(
@@ -117,6 +164,7 @@ def design_point(
     learned: np.ndarray,
     start: Proposal,
     seed: int,
+    masks: np.ndarray | None = None,
 ) -> Tuned:
     """Per scenario, the shifts θ of the family of :class:`Proposal` with the smallest cost
     ½‖μ(θ)‖² (over the innovations they drive) whose mean-path rollout has the event: the
@@ -160,6 +208,9 @@ def design_point(
         start: The first round's centre (its direction; e.g. a stressed proposal; zero:
             the first round's directions at random).
         seed: The directions' random stream.
+        masks: (S, P) bool, the shifts each row may move (default: every shift of a
+            learned driver whose innovation moves the levels; :func:`cover_masks` restricts
+            a search to one driver and time).
 
     Returns:
         The proposal at the design points (the naturalistic law for a scenario with none);
@@ -167,11 +218,14 @@ def design_point(
         ``events`` the mean-path rollouts with the event.
     """
     rng = np.random.default_rng(seed)
-    mask = _mask(m, windows, relevant, learned)  # (P,)
+    mask = np.broadcast_to(_mask(m, windows, relevant, learned), (scenarios, m * (2 + windows)))
+    if masks is not None:
+        mask = mask & masks  # (S, P)
     root = np.sqrt(_counts(m, windows, steps))  # (P,) y = root μ
-    p_n, free = len(mask), max(int(mask.sum()), 1)
+    p_n = mask.shape[1]
+    free = np.maximum(mask.sum(axis=1, keepdims=True), 1)  # (S, 1)
     mean = np.where(mask, flatten(start) * root, 0.0)  # (S, P) in y
-    spread = np.full((scenarios, p_n), SPREAD / np.sqrt(free))
+    spread = SPREAD / np.sqrt(free) * np.ones((scenarios, p_n))
     best_theta, best_cost = np.zeros((scenarios, p_n)), np.full(scenarios, np.inf)
     tuned = Tuned(Proposal.naturalistic(scenarios, m, windows), 0)
     scenario = np.repeat(np.arange(scenarios), candidates)  # (S C,)
@@ -179,7 +233,7 @@ def design_point(
     for r in range(rounds):
         noise = rng.standard_normal((scenarios, candidates, p_n))
         noise[:, 0] = 0.0  # the current centre itself
-        y = np.where(mask, mean[:, None] + spread[:, None] * noise, 0.0)  # (S, C, P)
+        y = np.where(mask[:, None], mean[:, None] + spread[:, None] * noise, 0.0)  # (S, C, P)
         y = _unit(y).reshape(-1, p_n)
         d = y / root  # (S C, P) shifts per unit of ‖y‖
         top = max_shift / np.maximum(np.abs(d).max(axis=1), 1e-12)  # (S C,)
@@ -198,7 +252,7 @@ def design_point(
         best = order[:, :keep]
         chosen = np.take_along_axis(y.reshape(scenarios, candidates, p_n), best[..., None], 1)
         mean = chosen.mean(axis=1)
-        spread = np.maximum(chosen.std(axis=1), SPREAD_FLOOR / np.sqrt(free))
+        spread = np.maximum(chosen.std(axis=1), SPREAD_FLOOR / np.sqrt(free))  # (S, P)
         first = order[:, 0]
         better = cost[np.arange(scenarios), first] < best_cost
         best_cost = np.where(better, cost[np.arange(scenarios), first], best_cost)
@@ -217,8 +271,8 @@ def design_point(
         if not len(rows):
             break
         y0 = best_theta[rows] * root  # (n, P)
-        turned = _directions(run, y0, rows, mask, root)  # (n, T, P)
-        tuned.rollouts += len(rows) * (1 + int(mask.sum()))
+        turned, diffs = _directions(run, y0, rows, mask[rows], root)  # (n, T, P)
+        tuned.rollouts += diffs
         d = (turned / root).reshape(-1, p_n)
         scen = np.repeat(rows, len(TURNS))
         top = max_shift / np.maximum(np.abs(d).max(axis=1), 1e-12)
@@ -235,7 +289,7 @@ def design_point(
         tuned.stages.append(
             {
                 "stage": rounds + r,
-                "rollouts": used + len(rows) * (1 + int(mask.sum())),
+                "rollouts": used + diffs,
                 "feasible_share": float(found.mean()),
                 "cost_median": float(np.median(best_cost)),
                 "scenarios_at_event": int(np.isfinite(best_cost).sum()),
@@ -244,3 +298,37 @@ def design_point(
     tuned.proposal = unflatten(best_theta, m, windows)
     tuned.cost = best_cost.tolist()
     return tuned
+
+
+def prune(theta: np.ndarray, cost: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mixture's components (S, C, P) with each scenario's points costlier than its
+    cheapest by more than ``margin`` nats (or with no event point) replaced by the cheapest:
+    the event near such a point is e^-margin less likely than at the cheapest, and the share
+    of rollouts it would take is worth more there. Any components give exact weights; this
+    only places the shares. Returns the components and which were kept (S, C).
+
+    Example:
+        >>> th = np.arange(3.0).reshape(1, 3, 1)
+        >>> out, kept = prune(th, np.array([[5.0, 2.0, np.inf]]), 4.0)
+        >>> out.ravel().tolist(), kept.tolist()
+        ([0.0, 1.0, 1.0], [[True, True, False]])
+    """
+    best = np.argmin(cost, axis=1)  # (S,)
+    low = cost[np.arange(len(cost)), best]  # (S,)
+    kept = np.isfinite(cost) & (cost <= low[:, None] + margin)
+    cheapest = theta[np.arange(len(theta)), best][:, None]  # (S, 1, P)
+    return np.where(kept[..., None], theta, cheapest), kept
+
+
+def scaled(theta: np.ndarray, scales: list[float]) -> np.ndarray:
+    """(S, C L, P) every component (S, C, P) at each of the L scales (point c's copies at
+    rows c L … c L + L − 1). The design point is the nearest event point of the *mean
+    path*; with the innovations' noise the event is reached along the same direction at a
+    smaller shift too, with larger weights: shrunken copies put rollouts there.
+
+    Example:
+        >>> scaled(np.array([[[2.0], [4.0]]]), [0.5, 1.0]).ravel().tolist()
+        [1.0, 2.0, 2.0, 4.0]
+    """
+    s_n, c_n, p_n = theta.shape
+    return (theta[:, :, None] * np.asarray(scales)[None, None, :, None]).reshape(s_n, -1, p_n)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 from omegaconf import DictConfig
 
-from tailq.validate import at_least, between, one_of, rule
+from tailq.validate import at_least, between, one_of, positive, rule
 
 __all__ = ["EVENTS", "METHODS", "RiskSection"]
 
@@ -16,6 +18,14 @@ EVENTS = ("collision", "ttc_below", "gap_below")
 # how the proposal is tuned: design, the dominating point (the most likely failure point of
 # the innovations, by deterministic rollouts); ce, multilevel cross-entropy
 METHODS = ("design", "ce")
+
+
+def _scales(value: Any) -> str | None:
+    """A non-empty list of positive numbers."""
+    values = list(value) if isinstance(value, Iterable) and not isinstance(value, str) else None
+    if not values or any(positive(v) for v in values):
+        return "must be a non-empty list of positive numbers, e.g. [0.7,1.0]"
+    return None
 
 
 @dataclass
@@ -35,6 +45,29 @@ class RiskSection:
     # design points per scenario: independent searches (their own random directions) whose
     # points the final stage mixes with equal shares, for events with several failure points
     design_points: int = field(default=1, metadata=rule(at_least(1)))
+    # covering searches per scenario (with design): per learned driver one on its u_0 alone and
+    # one per window on its ε in that window and the next, each a component of the final
+    # stage's mixture beside the design points: the event reached by that driver at that time
+    cover: bool = True
+    # the covering searches' directions per round, rounds and gradient steps (they move one
+    # to three shifts: a small search)
+    cover_candidates: int = field(default=6, metadata=rule(at_least(2)))
+    cover_rounds: int = field(default=2, metadata=rule(at_least(1)))
+    cover_refine: int = field(default=3, metadata=rule(at_least(0)))
+    # nats: a scenario's components costlier than its cheapest by more than this give their
+    # share to the cheapest (their part of the event is e^-margin as likely)
+    cover_margin: float = field(default=6.0, metadata=rule(at_least(0)))
+    # every mixture component (design) at each of these multiples of its shift: the mean
+    # path's event point overshoots where the noisy rollouts reach the event
+    scales: list[float] = field(default_factory=lambda: [1.0], metadata=rule(_scales))
+    # design: rollouts per scenario of each refit stage, which moves every mixture component
+    # to the mean of the innovations over its share of the stage's event rollouts (weighted),
+    # where the noisy rollouts reach the event (0: no refit; the stages count in the cost)
+    refit: int = field(default=0, metadata=rule(at_least(0)))
+    refit_stages: int = field(default=1, metadata=rule(at_least(1)))
+    # a component whose share of a refit stage's events has a smaller effective size keeps
+    # its mean
+    refit_min_ess: float = field(default=10.0, metadata=rule(at_least(1)))
     # final-stage rollouts per scenario (all shards together)
     rollouts: int = field(default=1000, metadata=rule(at_least(2)))
     # cross-entropy tuning: rollouts per scenario and stage, at most `stages` stages

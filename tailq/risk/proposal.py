@@ -9,7 +9,7 @@ import numpy as np
 
 from tailq.rollout.processes import InnovationShift
 
-__all__ = ["Proposal", "log_weights", "mixture_log_weights"]
+__all__ = ["Proposal", "component_log_ratios", "log_weights", "mixture_log_weights"]
 
 
 @dataclass
@@ -124,6 +124,30 @@ def log_weights(log_ratio: np.ndarray, m: int, defensive: float) -> np.ndarray:
     return -np.logaddexp(np.log(defensive), np.log1p(-defensive) + s)
 
 
+def component_log_ratios(
+    proposal: Proposal,
+    scenario: np.ndarray,
+    learned: np.ndarray,
+    x_u0: np.ndarray,
+    x_eta: np.ndarray,
+    eps_sum: np.ndarray,
+    eps_count: np.ndarray,
+) -> np.ndarray:
+    """(R, J) log q_j/p of each rollout under each of the J components of its scenario, from
+    the innovations' sufficient statistics: S_j = Σ (μ_j x − μ_j²/2) over the u_0, η (R, M)
+    and the ε draws of each window (sums and counts (R, M, W)) of the learned positions (M,)."""
+    j = proposal.components
+    rows = scenario[:, None] * j + np.arange(j)  # (R, J)
+    on = learned[None, None, :]  # (1, 1, M)
+    u0, eta = proposal.u0[rows] * on, proposal.eta[rows] * on  # (R, J, M)
+    eps = proposal.eps[rows] * on[..., None]  # (R, J, M, W)
+    return (
+        (u0 * x_u0[:, None] - 0.5 * u0**2).sum(axis=2)
+        + (eta * x_eta[:, None] - 0.5 * eta**2).sum(axis=2)
+        + (eps * eps_sum[:, None] - 0.5 * eps_count[:, None] * eps**2).sum(axis=(2, 3))
+    )
+
+
 def mixture_log_weights(
     proposal: Proposal,
     scenario: np.ndarray,
@@ -134,9 +158,8 @@ def mixture_log_weights(
     eps_count: np.ndarray,
 ) -> np.ndarray:
     """Log importance weights (R,) log p/q under the mixture q = λ p + (1 − λ) Σ_j q_j / J of
-    the J components of each rollout's scenario, from the innovations' sufficient
-    statistics: S_j = Σ (μ_j x − μ_j²/2) over the u_0, η (R, M) and the ε draws of each
-    window (sums and counts (R, M, W)) of the learned positions (M,).
+    the J components of each rollout's scenario (the balance heuristic: every component's
+    density in every weight), in log-sum-exp from :func:`component_log_ratios`.
 
     Example:
         >>> p = Proposal(np.array([[1.0], [-1.0]]), np.zeros((2, 1)), np.zeros((2, 1, 1)), 0.0, 2)
@@ -145,17 +168,8 @@ def mixture_log_weights(
         >>> bool(np.isclose(w[0], -np.log((np.exp(0.5) + np.exp(-1.5)) / 2)))
         True
     """
-    j = proposal.components
-    rows = scenario[:, None] * j + np.arange(j)  # (R, J)
-    on = learned[None, None, :]  # (1, 1, M)
-    u0, eta = proposal.u0[rows] * on, proposal.eta[rows] * on  # (R, J, M)
-    eps = proposal.eps[rows] * on[..., None]  # (R, J, M, W)
-    s = (
-        (u0 * x_u0[:, None] - 0.5 * u0**2).sum(axis=2)
-        + (eta * x_eta[:, None] - 0.5 * eta**2).sum(axis=2)
-        + (eps * eps_sum[:, None] - 0.5 * eps_count[:, None] * eps**2).sum(axis=(2, 3))
-    )  # (R, J) log q_j / p
-    mixed = np.logaddexp.reduce(s, axis=1) - np.log(j)  # (R,)
+    s = component_log_ratios(proposal, scenario, learned, x_u0, x_eta, eps_sum, eps_count)
+    mixed = np.logaddexp.reduce(s, axis=1) - np.log(proposal.components)  # (R,)
     if proposal.defensive <= 0.0:
         return -mixed
     return -np.logaddexp(np.log(proposal.defensive), np.log1p(-proposal.defensive) + mixed)

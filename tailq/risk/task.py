@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -18,13 +19,21 @@ from tailq.data.dataset import load_prepared
 from tailq.device import resolve_device
 from tailq.errors import TailqError
 from tailq.progress import progress
-from tailq.risk.design import design_point, unflatten
+from tailq.risk.design import (
+    cover_masks,
+    describe,
+    design_point,
+    flatten,
+    prune,
+    scaled,
+    unflatten,
+)
 from tailq.risk.estimate import estimate
 from tailq.risk.figures import convergence, plot_convergence
 from tailq.risk.proposal import Proposal
 from tailq.risk.sampler import Batch, Platoon, failure_frame, seed_of, simulate
 from tailq.risk.shards import SAMPLE_COLUMNS, read_shards, shard_sizes, top_failures
-from tailq.risk.tuning import Tuned, cross_entropy
+from tailq.risk.tuning import Tuned, cross_entropy, mixture_update
 from tailq.rollout.ego import load_ego
 from tailq.rollout.platoon import Event, script_leader
 from tailq.rollout.plots import plot_spacetime
@@ -42,8 +51,8 @@ from tailq.runs import (
 __all__ = ["run", "persistence"]
 
 # stream keys of seed_of: the CE stages, the final stage's shards, plain Monte Carlo, the
-# design search's directions
-_CE, _FINAL, _PLAIN, _DESIGN = 0, 1, 2, 3
+# design search's directions, the refit stages
+_CE, _FINAL, _PLAIN, _DESIGN, _REFIT = 0, 1, 2, 3, 4
 
 
 def persistence(r: DictConfig, run_dir: Path) -> dict:
@@ -149,27 +158,8 @@ class _Study:
             "learned": pl.learned,
             "start": start,
         }
-        if k.method == "design":  # J independent searches per scenario, one batched search
-            j, s_n = int(k.design_points), self.sc.count
-            common["start"] = Proposal(
-                *(np.repeat(a, j, axis=0) for a in (start.u0, start.eta, start.eps))
-            )
-            tuned = design_point(
-                lambda theta, rows: self._mean_paths(theta, rows // j),
-                s_n * j,
-                pl.m,
-                int(k.windows),
-                self.sc.steps,
-                candidates=int(k.design_candidates),
-                rounds=int(k.design_rounds),
-                bisections=int(k.design_bisections),
-                refine=int(k.design_refine),
-                seed=seed_of(int(k.seed), _DESIGN),
-                **common,
-            )
-            tuned.proposal.components = j
-            tuned.cost = np.reshape(tuned.cost, (s_n, j)).tolist()
-            return tuned
+        if k.method == "design":
+            return self._design(common)
 
         def stage(proposal: Proposal, i: int) -> Batch:
             return _concat([b for _, _, b in self._batches(proposal, int(k.ce_rollouts), (_CE, i))])
@@ -184,6 +174,113 @@ class _Study:
             pooled=bool(k.pool),
             **common,
         )
+
+    def _search(self, common: dict, per: int, masks, key: tuple[int, ...], **settings) -> Tuned:
+        """``per`` design searches per scenario (rows s ``per`` + i), one batched search."""
+        start = common["start"]
+        return design_point(
+            lambda theta, rows: self._mean_paths(theta, rows // per),
+            self.sc.count * per,
+            self.platoon.m,
+            int(self.k.windows),
+            self.sc.steps,
+            bisections=int(self.k.design_bisections),
+            seed=seed_of(int(self.k.seed), *key),
+            masks=masks,
+            **settings,
+            **common
+            | {
+                "start": Proposal(
+                    *(np.repeat(a, per, axis=0) for a in (start.u0, start.eta, start.eps))
+                )
+            },
+        )
+
+    def _design(self, common: dict) -> Tuned:
+        """The design points (``risk.design_points`` J independent searches per scenario)
+        and, with ``risk.cover``, the covering searches (per learned driver and time, on a
+        few shifts each): the final stage's mixture components, the costly ones pruned."""
+        k, pl = self.k, self.platoon
+        j, s_n, w = int(k.design_points), self.sc.count, int(k.windows)
+        tuned = self._search(
+            common,
+            j,
+            None,
+            (_DESIGN,),
+            candidates=int(k.design_candidates),
+            rounds=int(k.design_rounds),
+            refine=int(k.design_refine),
+        )
+        cost = np.reshape(tuned.cost, (s_n, j))
+        tuned.cost = cost.tolist()
+        theta = flatten(tuned.proposal).reshape(s_n, j, -1)  # (S, J, P)
+        if k.cover:
+            cover = self._cover(common)
+            c_n = len(cover.cover["searches"])
+            theta = np.concatenate([theta, flatten(cover.proposal).reshape(s_n, c_n, -1)], axis=1)
+            costs = np.concatenate([cost, np.reshape(cover.cost, (s_n, c_n))], axis=1)
+            theta, kept = prune(theta, costs, float(k.cover_margin))  # (S, J + K, P)
+            tuned.rollouts += cover.rollouts
+            tuned.events += cover.events
+            tuned.best = min(tuned.best, cover.best)
+            tuned.stages += [{**st, "search": "cover"} for st in cover.stages]
+            tuned.cover = {
+                **cover.cover,
+                "cost": costs[:, j:].tolist(),
+                "kept": kept.tolist(),
+                "components_kept": kept.sum(axis=1).tolist(),
+            }
+        theta = scaled(theta, [float(x) for x in k.scales])  # (S, C L, P)
+        tuned.proposal = unflatten(theta.reshape(-1, theta.shape[2]), pl.m, w)
+        tuned.proposal.components = theta.shape[1]
+        for i in range(int(k.refit_stages) if int(k.refit) else 0):
+            self._refit(tuned, common, i)
+        return tuned
+
+    def _refit(self, tuned: Tuned, common: dict, stage: int) -> None:
+        """One refit stage: ``risk.refit`` rollouts per scenario from the mixture (with the
+        final stage's defensive share), each component moved by :func:`mixture_update`."""
+        k = self.k
+        mix = dataclasses.replace(tuned.proposal, defensive=float(k.defensive))
+        batch = _concat([b for _, _, b in self._batches(mix, int(k.refit), (_REFIT, stage))])
+        new, ess = mixture_update(
+            mix,
+            batch,
+            common["relevant"],
+            self.platoon.learned,
+            float(k.max_shift),
+            float(k.refit_min_ess),
+        )
+        new.defensive = 0.0
+        tuned.proposal = new
+        tuned.rollouts += len(batch.scenario)
+        tuned.events += int(batch.event.sum())
+        tuned.stages.append(
+            {
+                "stage": len(tuned.stages),
+                "search": "refit",
+                "rollouts": len(batch.scenario),
+                "event_share": float(batch.event.mean()),
+                "components_moved": int((ess >= float(k.refit_min_ess)).sum()),
+                "component_ess": ess.reshape(self.sc.count, -1).round(2).tolist(),
+            }
+        )
+
+    def _cover(self, common: dict) -> Tuned:
+        """The covering searches, per scenario one per learned driver and window."""
+        k, pl = self.k, self.platoon
+        masks = cover_masks(pl.m, int(k.windows), common["relevant"], pl.learned)  # (K, P)
+        cover = self._search(
+            common,
+            len(masks),
+            np.tile(masks, (self.sc.count, 1)),
+            (_DESIGN, 1),
+            candidates=int(k.cover_candidates),
+            rounds=int(k.cover_rounds),
+            refine=int(k.cover_refine),
+        )
+        cover.cover = {"searches": [describe(row, pl.m, int(k.windows)) for row in masks]}
+        return cover
 
     def _mean_paths(
         self, theta: np.ndarray, scenario: np.ndarray
@@ -295,6 +392,23 @@ def _check_tuned(tuned: Tuned, k: DictConfig) -> None:
         " at the last stage); raise risk.stages or risk.ce_rollouts, start stressed"
         " (risk.start=-1: the learned drivers brake; +1: they accelerate)," + nearer
     )
+
+
+def _plain_keys(results: dict) -> dict:
+    """Plain Monte Carlo's pooled keys, with each scenario's estimate, CI and events."""
+    per = [
+        {key: r[key] for key in ("scenario", "estimate", "ci", "event_rollouts", "samples")}
+        for r in results["per_scenario"]
+    ]
+    return {**results["pooled"], "per_scenario": per}
+
+
+def _costs(tuning: dict) -> list[list[float]] | None:
+    """Per scenario the costs of every mixture component's search (design and cover)."""
+    cover = tuning.get("cover")
+    if cover is None or tuning["design_cost"] is None:
+        return tuning["design_cost"]
+    return [a + b for a, b in zip(tuning["design_cost"], cover["cost"], strict=True)]
 
 
 def _trained_range(learned) -> tuple[float, float]:
@@ -438,7 +552,7 @@ def _merge(cfg: DictConfig) -> Path:
         **provenance(),
         "merged": [str(s.path) for s in shards],
         "shards_run": sorted(int(x) for x in samples["shard"].unique()),
-        **_report(results, beyond, trained, k, first["tuning"]["design_cost"]),
+        **_report(results, beyond, trained, k, _costs(first["tuning"])),
     }
     metrics["failures"] = _failure_rows(failures)
     out = new_run_dir(cfg.paths.root, "risk", "merge")
@@ -529,9 +643,17 @@ def run(cfg: DictConfig) -> Path:
     sizes = shard_sizes(int(k.rollouts), int(k.shards))
     shards = list(range(int(k.shards))) if k.shard is None else [int(k.shard)]
     tuning = (
-        (int(k.design_candidates) * int(k.design_rounds) + 4 * int(k.design_refine))
+        (
+            (int(k.design_candidates) * int(k.design_rounds) + 4 * int(k.design_refine))
+            * int(k.design_points)
+            + (int(k.cover_candidates) * int(k.cover_rounds) + 4 * int(k.cover_refine))
+            * 2
+            * int(r.followers)
+            * int(k.windows)
+            * bool(k.cover)
+        )
         * (1 + int(k.design_bisections))
-        * int(k.design_points)
+        + int(k.refit) * int(k.refit_stages)
         if k.method == "design"
         else int(k.ce_rollouts) * int(k.stages)
     )  # at most, per scenario
@@ -580,7 +702,12 @@ def run(cfg: DictConfig) -> Path:
         "proposal": {
             "family": "mean shifts of u_0, eta and eps_t (piecewise constant over"
             " risk.windows windows) per position, "
-            + (f"a mixture of {k.design_points} design points " if k.method == "design" else "")
+            + (
+                f"a mixture of {k.design_points} design points"
+                + (" and the covering searches' points " if k.cover else " ")
+                if k.method == "design"
+                else ""
+            )
             + ("shared by all scenarios" if k.pool and k.method == "ce" else "per scenario"),
             "sha256": hashlib.sha256(json.dumps(proposal_dict).encode()).hexdigest(),
         },
@@ -591,10 +718,13 @@ def run(cfg: DictConfig) -> Path:
             "events": tuned.events,
             "per_scenario_rollouts": ce.tolist(),
             "design_cost": tuned.cost,
+            "cover": tuned.cover,
         },
         "shards_run": shards,
-        **_report(results, beyond, trained, k, tuned.cost),
-        "plain_mc": estimate(plain, np.zeros(sc.count), 1.0, 0, 0)["pooled"]
+        **_report(
+            results, beyond, trained, k, _costs({"design_cost": tuned.cost, "cover": tuned.cover})
+        ),
+        "plain_mc": _plain_keys(estimate(plain, np.zeros(sc.count), 1.0, 0, 0))
         if plain is not None
         else None,
     }

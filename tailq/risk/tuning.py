@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tailq.risk.proposal import Proposal
+from tailq.risk.proposal import Proposal, component_log_ratios
 from tailq.risk.sampler import Batch
 
-__all__ = ["Tuned", "cross_entropy", "ce_update"]
+__all__ = ["Tuned", "cross_entropy", "ce_update", "mixture_update"]
 
 
 @dataclass
@@ -24,6 +24,8 @@ class Tuned:
     best: float = np.inf  # the lowest severity reached
     # the design search: per scenario ½‖x*‖² of its design point (inf: none found)
     cost: list[float] | None = None
+    # the covering searches (risk.cover): each's free shifts, costs (S, K), kept (S, K)
+    cover: dict | None = None
 
 
 def _weighted_mean(num: np.ndarray, den: np.ndarray, old: np.ndarray) -> np.ndarray:
@@ -78,6 +80,65 @@ def ce_update(
         else mean(batch.eps_sum, batch.eps_count, proposal.eps)
     )
     return Proposal(u0, eta, eps, proposal.defensive)
+
+
+def mixture_update(
+    proposal: Proposal,
+    batch: Batch,
+    relevant: dict[str, bool],
+    learned: np.ndarray,
+    max_shift: float,
+    min_ess: float,
+) -> tuple[Proposal, np.ndarray]:
+    """One cross-entropy (EM) step of a Gaussian mixture of mean shifts (Kurtz and Song
+    2013): every component's new mean is the mean of the innovations over the batch's event
+    rollouts weighted by their importance weight times the component's responsibility
+    q_j / Σ_l q_l (its share of the mixture density at the rollout), i.e. the conditional
+    mean of the innovations given the event, in that component's part of the event set;
+    the minimiser of the cross entropy to the zero-variance law p(x | event) within the
+    family. A component whose share of the event rollouts (the sum of its responsibilities)
+    or their weights' effective size is below ``min_ess`` keeps its mean (too few to
+    estimate one). Returns the new proposal and each component's smaller of the two.
+    """
+    c = proposal.components
+    s = component_log_ratios(
+        proposal, batch.scenario, learned, batch.x_u0, batch.x_eta, batch.eps_sum, batch.eps_count
+    )  # (R, C)
+    log_r = s - np.logaddexp.reduce(s, axis=1, keepdims=True)  # (R, C) responsibilities
+    log_v = batch.log_w[:, None] + log_r
+    rows = (batch.scenario[:, None] * c + np.arange(c)).ravel()  # each rollout per component
+    log_v = np.where(batch.event[:, None], log_v, -np.inf).ravel()
+    top = np.full(len(proposal.u0), -np.inf)
+    np.maximum.at(top, rows, log_v)
+    v = np.where(np.isfinite(log_v), np.exp(log_v - top[rows]), 0.0)
+    num, den = np.zeros(len(top)), np.zeros(len(top))
+    np.add.at(num, rows, v)
+    np.add.at(den, rows, v**2)
+    ess = np.where(den > 0, num**2 / np.where(den > 0, den, 1.0), 0.0)  # (S C,)
+    owned = np.zeros(len(top))  # the event rollouts each component accounts for
+    np.add.at(owned, rows, np.where(batch.event[:, None], np.exp(log_r), 0.0).ravel())
+    ess = np.minimum(ess, owned)
+    spread = Batch(
+        scenario=rows,
+        log_w=np.where(v > 0, np.log(np.where(v > 0, v, 1.0)), -np.inf),
+        severity=np.zeros(len(rows)),
+        event=v > 0,
+        log_density=np.zeros(len(rows)),
+        **{
+            k: np.repeat(getattr(batch, k), c, axis=0)
+            for k in ("x_u0", "x_eta", "eps_sum", "eps_count")
+        },
+        levels=np.empty(0),
+        rollouts=None,
+        event_level=batch.event_level,
+    )
+    new = ce_update(proposal, spread, spread.event, relevant, learned, 1.0, max_shift)
+    keep = ess < min_ess
+    for name in ("u0", "eta", "eps"):
+        old, upd = getattr(proposal, name), getattr(new, name)
+        upd[keep] = old[keep]
+    new.defensive, new.components = proposal.defensive, c
+    return new, ess
 
 
 def cross_entropy(
