@@ -6,10 +6,12 @@ import argparse
 import contextlib
 import io
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from benchmarks.common import known_truth_dataset, train_run
@@ -78,20 +80,36 @@ def unbiased(
     rollouts: int,
     ref_path: Path | None = None,
 ) -> list[str]:
-    """IS CIs over seeds against one plain Monte Carlo estimate of the same p."""
+    """IS CIs over seeds against one plain Monte Carlo estimate of the same p (the seeds
+    first: the reference may still be on its way to ``ref_path`` from another process)."""
+    rows, wall = [], 0.0
+    for seed in range(seeds):
+        m, t = _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
+        wall += t
+        rows.append((seed, m))
+        print(  # the seeds take long: progress (and the numbers) as they come
+            f"seed {seed}: {m['estimate']:.4g} [{m['ci'][0]:.4g}, {m['ci'][1]:.4g}]"
+            f" ESS {m['ess']:.3g}, {m['rollouts']:.0f} rollouts, {t:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
     mc, took, read = reference(run_dir, tmp, common, plain, ref_path)
     lines = [
         f"Plain Monte Carlo: {mc['rollouts']:.0f} rollouts, {mc['event_rollouts']} events,"
         f" p = {_fmt(mc['estimate'])} [{_fmt(mc['ci'][0])}, {_fmt(mc['ci'][1])}]"
-        f" ({took:.0f} s; {'read from ' + str(ref_path) if read else 'computed'}).",
+        f" ({took:.0f} s; {'read from ' + str(ref_path) if read else 'computed'}); per"
+        " scenario "
+        + ", ".join(
+            f"{_fmt(r['estimate'])} ({r['event_rollouts']} events)"
+            for r in mc.get("per_scenario", [])
+        )
+        + ".",
         "",
         "| seed | IS estimate | 95 % CI | rel. half-width | ESS | rollouts | covers plain |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    covered, wall = 0, 0.0
-    for seed in range(seeds):
-        m, t = _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
-        wall += t
+    covered = 0
+    for seed, m in rows:
         hit = m["ci"][0] <= mc["estimate"] <= m["ci"][1]
         covered += hit
         lines.append(
@@ -99,10 +117,16 @@ def unbiased(
             f" {_fmt(m['ci'][1])}] | {_fmt(m['rel_half_width'])} | {_fmt(m['ess'])} |"
             f" {m['rollouts']:.0f} | {'yes' if hit else 'no'} |"
         )
+    est = np.array([m["estimate"] for _, m in rows])
+    ess = np.array([m["ess"] for _, m in rows])
     lines += [
         "",
         f"The IS 95 % CIs cover the plain estimate in {covered} of {seeds} seeds"
-        f" ({wall:.0f} s for seeds 1 …).",
+        f" ({wall:.0f} s for the {seeds} seeds). Mean IS estimate {_fmt(est.mean())}"
+        f" ± {_fmt(est.std(ddof=1) / np.sqrt(len(est)) if len(est) > 1 else None)} (its"
+        f" standard error over the seeds) against plain {_fmt(mc['estimate'])};"
+        f" median ESS {_fmt(float(np.median(ess)))} (range {_fmt(ess.min())}–{_fmt(ess.max())});"
+        f" median rollouts {np.median([m['rollouts'] for _, m in rows]):.0f}.",
         "",
     ]
     return lines
@@ -160,6 +184,7 @@ def main(a: argparse.Namespace) -> str:
             f"risk.pool={str(not a.per_scenario).lower()}",
             f"risk.windows={a.windows}",
             f"risk.design_points={a.design_points}",
+            *a.set,
         ]
         check = [
             *base,
@@ -240,6 +265,8 @@ if __name__ == "__main__":
     # the plain Monte Carlo reference of the check, read from here if it holds one of the
     # same run and configuration, else computed and written here
     p.add_argument("--reference", type=Path)
+    # more tailq risk overrides for every study, e.g. --set risk.refit=300 risk.cover=false
+    p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--start", type=float, default=-1.0)  # the collisions' stressed first stage
     p.add_argument("--per-scenario", action="store_true")  # risk.pool=false

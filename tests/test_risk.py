@@ -420,7 +420,7 @@ def test_bad_inputs_are_one_line_exit_2(overrides, message, tmp_path):
         ),
         (
             "design",
-            r"no mean-path rollout of the design search \(6 rollouts\).* shifts up to"
+            r"no mean-path rollout of the design search \(126 rollouts\).* shifts up to"
             " risk.max_shift=0.1.*raise risk.max_shift",
         ),
     ],

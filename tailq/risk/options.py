@@ -59,7 +59,7 @@ class RiskSection:
     cover_margin: float = field(default=6.0, metadata=rule(at_least(0)))
     # every mixture component (design) at each of these multiples of its shift: the mean
     # path's event point overshoots where the noisy rollouts reach the event
-    scales: list[float] = field(default_factory=lambda: [1.0], metadata=rule(_scales))
+    scales: list[float] = field(default_factory=lambda: [0.5, 0.75, 1.0], metadata=rule(_scales))
     # design: rollouts per scenario of each refit stage, which moves every mixture component
     # to the mean of the innovations over its share of the stage's event rollouts (weighted),
     # where the noisy rollouts reach the event (0: no refit; the stages count in the cost)
