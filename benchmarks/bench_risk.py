@@ -79,11 +79,13 @@ def unbiased(
     seeds: int,
     rollouts: int,
     ref_path: Path | None = None,
+    first_seed: int = 0,
 ) -> list[str]:
-    """IS CIs over seeds against one plain Monte Carlo estimate of the same p (the seeds
-    first: the reference may still be on its way to ``ref_path`` from another process)."""
+    """IS CIs over ``seeds`` seeds from ``first_seed`` on against one plain Monte Carlo
+    estimate of the same p (the seeds first: the reference may still be on its way to
+    ``ref_path`` from another process, e.g. the other half of the seeds)."""
     rows, wall = [], 0.0
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         m, t = _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
         wall += t
         rows.append((seed, m))
@@ -212,7 +214,16 @@ def main(a: argparse.Namespace) -> str:
         ]
         first = next(iter(runs.values()))
         if "unbiased" in a.parts:
-            lines += unbiased(first, tmp, check, a.plain, a.seeds, a.rollouts_check, a.reference)
+            lines += unbiased(
+                first,
+                tmp,
+                check,
+                a.plain,
+                a.seeds,
+                a.rollouts_check,
+                a.reference,
+                first_seed=a.first_seed,
+            )
         if "efficiency" not in a.parts:
             return "\n".join(lines)
         lines += [
@@ -268,6 +279,7 @@ if __name__ == "__main__":
     # more tailq risk overrides for every study, e.g. --set risk.refit=300 risk.cover=false
     p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--seeds", type=int, default=20)
+    p.add_argument("--first-seed", type=int, default=0)  # seeds from here (split a study)
     p.add_argument("--start", type=float, default=-1.0)  # the collisions' stressed first stage
     p.add_argument("--per-scenario", action="store_true")  # risk.pool=false
     p.add_argument("--threads", type=int, default=2)

@@ -420,6 +420,7 @@ def test_bad_inputs_are_one_line_exit_2(overrides, message, tmp_path):
         ),
         (
             "design",
+            # 6 mean paths of the design search, 120 of the 2 drivers × 5 windows covering ones
             r"no mean-path rollout of the design search \(126 rollouts\).* shifts up to"
             " risk.max_shift=0.1.*raise risk.max_shift",
         ),
