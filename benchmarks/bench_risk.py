@@ -160,6 +160,58 @@ def efficiency(runs: dict[str, Path], tmp: Path, common: list[str], rhos: list[f
     return lines
 
 
+def throughput(run_dir: Path, duration: float, rollouts: int, repeats: int = 3) -> list[str]:
+    """Rollouts/s of the batched engine with the run's drivers (naturalistic, ρ = 0.9, behind
+    the ACC in 3 scenarios), the stacked MLP's inference in blocks (the default) against one
+    pass over all rows, alternated; and whether both gave the same severities and events."""
+    import tailq.models.nets as nets
+    from tailq.api import load
+    from tailq.data.dataset import load_prepared
+    from tailq.risk.proposal import Proposal
+    from tailq.risk.sampler import Platoon, simulate
+    from tailq.rollout.ego import load_ego
+    from tailq.rollout.scenarios import held_out_scenarios
+
+    learned = load(run_dir)
+    prepared = load_prepared(learned.summary["dataset"])
+    sc = held_out_scenarios(prepared, duration, 3, 0)
+    platoon = Platoon(
+        learned.model,
+        load_ego("tailq.rollout.ego:ACC", {}),
+        2,
+        3,
+        0.9,
+        0.0,
+        prepared.feature_set,
+        learned.name,
+    )
+    scenario = np.repeat(np.arange(sc.count), rollouts // sc.count)
+    natural = Proposal.naturalistic(sc.count, 3, 5)
+    blocks = nets.INFERENCE_ROWS
+    rates, outs = {"blocks": [], "one pass": []}, {}
+    for _ in range(repeats):
+        for name, rows in (("one pass", 10**12), ("blocks", blocks)):
+            nets.INFERENCE_ROWS = rows
+            start = time.perf_counter()
+            b = simulate(sc, platoon, natural, scenario, 7, "ttc_below", 12.0)
+            rates[name].append(len(scenario) / (time.perf_counter() - start))
+            outs[name] = (b.severity, b.event)
+    nets.INFERENCE_ROWS = blocks
+    same = all(np.array_equal(x, y) for x, y in zip(outs["blocks"], outs["one pass"], strict=True))
+    lines = [
+        f"Batched engine, {len(scenario)} naturalistic rollouts of {duration:g} s per call,"
+        f" {repeats} calls per variant, alternated; same severities and events: {same}.",
+        "",
+        "| stacked MLP inference | rollouts/s (median) | calls |",
+        "| --- | --- | --- |",
+    ]
+    for name, label in (("one pass", "one pass over all rows"), ("blocks", f"blocks of {blocks}")):
+        r = rates[name]
+        lines.append(f"| {label} | {np.median(r):.0f} | {', '.join(f'{x:.0f}' for x in r)} |")
+    ratio = np.median(rates["blocks"]) / np.median(rates["one pass"])
+    return [*lines, "", f"Blocks ÷ one pass: {ratio:.2f}×.", ""]
+
+
 def main(a: argparse.Namespace) -> str:
     torch.set_num_threads(a.threads)
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -213,6 +265,8 @@ def main(a: argparse.Namespace) -> str:
             "",
         ]
         first = next(iter(runs.values()))
+        if "throughput" in a.parts:
+            lines += throughput(first, a.check_duration, a.throughput_rollouts)
         if "unbiased" in a.parts:
             lines += unbiased(
                 first,
@@ -260,7 +314,10 @@ if __name__ == "__main__":
     p.add_argument("--windows", type=int, default=5)  # risk.windows
     p.add_argument("--design-points", type=int, default=1)  # risk.design_points
     p.add_argument(
-        "--parts", nargs="+", choices=["unbiased", "efficiency"], default=["unbiased", "efficiency"]
+        "--parts",
+        nargs="+",
+        choices=["throughput", "unbiased", "efficiency"],
+        default=["unbiased", "efficiency"],
     )
     p.add_argument("--scenarios", type=int, default=10)
     p.add_argument("--followers", type=int, default=2)
@@ -280,6 +337,7 @@ if __name__ == "__main__":
     p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--first-seed", type=int, default=0)  # seeds from here (split a study)
+    p.add_argument("--throughput-rollouts", type=int, default=1500)  # per call
     p.add_argument("--start", type=float, default=-1.0)  # the collisions' stressed first stage
     p.add_argument("--per-scenario", action="store_true")  # risk.pool=false
     p.add_argument("--threads", type=int, default=2)

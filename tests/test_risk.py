@@ -376,6 +376,15 @@ def test_cli_sweep_of_shards_and_merge(trained, tmp_path):
     tuning = m["tuning"]["rollouts"]  # the design search's, counted once
     assert m["tuning"]["method"] == "design" and tuning >= 2 * 2 * 3
     assert np.shape(m["tuning"]["design_cost"]) == (2, 2)  # 2 design points per scenario
+    cover = m["tuning"]["cover"]  # the learned driver (position 1) at each of the 5 windows
+    assert cover["searches"][0] == "position 1: u0, eps windows 0-1"
+    assert cover["searches"][1:] == [f"position 1: eps windows {j}-{j + 1}" for j in (1, 2, 3)] + [
+        "position 1: eps window 4"
+    ]
+    assert np.shape(cover["cost"]) == (2, 5) and np.shape(cover["kept"]) == (2, 2 + 5)
+    proposal = json.loads((merged / "proposal.json").read_text())
+    assert proposal["components"] == (2 + 5) * 3  # every point at the 3 default scales
+    assert np.shape(proposal["u0"]) == (2 * 7 * 3, 2)
     assert m["shards_run"] == [0, 1] and m["rollouts"] == 2 * 24 + tuning
     assert 0 <= m["ci"][0] <= m["estimate"] <= m["ci"][1]
     fail = pd.read_parquet(merged / "failures.parquet")

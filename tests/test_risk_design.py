@@ -208,6 +208,10 @@ def test_a_scenario_without_an_event_point_keeps_the_naturalistic_law_and_every_
         ("risk.design_candidates=1", "risk.design_candidates"),
         ("risk.design_bisections=0", "risk.design_bisections"),
         ("risk.design_points=0", "risk.design_points=0: must be >= 1"),
+        ("risk.scales=[0.5,0]", "risk.scales"),
+        ("risk.scales=[]", "risk.scales"),
+        ("risk.cover_candidates=1", "risk.cover_candidates"),
+        ("risk.refit=-1", "risk.refit"),
     ],
 )
 def test_bad_design_settings_are_one_line_exit_2(override, message, tmp_path):

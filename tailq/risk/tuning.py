@@ -24,7 +24,8 @@ class Tuned:
     best: float = np.inf  # the lowest severity reached
     # the design search: per scenario ½‖x*‖² of its design point (inf: none found)
     cost: list[float] | None = None
-    # the covering searches (risk.cover): each's free shifts, costs (S, K), kept (S, K)
+    # the covering searches (risk.cover): their free shifts, costs (S, K), and which of the
+    # J + K components were kept (S, J + K)
     cover: dict | None = None
 
 
