@@ -19,8 +19,9 @@ from tailq.config import compose
 from tailq.errors import TailqError
 
 
-def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
-    """``tailq risk`` in-process (its table not printed); its metrics.json and wall time."""
+def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float, Path]:
+    """``tailq risk`` in-process (its table not printed); its metrics.json, wall time and
+    output directory."""
     from tailq.risk.task import run
 
     start = time.perf_counter()
@@ -37,7 +38,7 @@ def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
                 ],
             )
         )
-    return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start
+    return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start, out
 
 
 # the risk.* settings that change plain Monte Carlo's estimate (the others tune the proposal)
@@ -61,7 +62,7 @@ def reference(
         saved = json.loads(path.read_text())
         if saved["key"] == key:
             return saved["plain_mc"], saved["seconds"], True
-    ref, took = _risk(
+    ref, took, _ = _risk(
         run_dir, tmp, [*common, f"risk.plain={plain}", "risk.rollouts=2", "risk.cover=false"]
     )
     if path is not None:
@@ -86,7 +87,7 @@ def unbiased(
     ``ref_path`` from another process, e.g. the other half of the seeds)."""
     rows, wall = [], 0.0
     for seed in range(first_seed, first_seed + seeds):
-        m, t = _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
+        m, t, _ = _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
         wall += t
         rows.append((seed, m))
         print(  # the seeds take long: progress (and the numbers) as they come
@@ -143,7 +144,7 @@ def efficiency(runs: dict[str, Path], tmp: Path, common: list[str], rhos: list[f
     for name, run_dir in runs.items():
         for rho in rhos:
             try:
-                m, took = _risk(run_dir, tmp, [*common, f"rollout.rho={rho}"])
+                m, took, _ = _risk(run_dir, tmp, [*common, f"rollout.rho={rho}"])
             except TailqError as err:  # e.g. no event in tuning: say so, go on
                 lines.append(f"| {name} | {rho:g} | {err} |" + " |" * 8)
                 continue
@@ -160,31 +161,31 @@ def efficiency(runs: dict[str, Path], tmp: Path, common: list[str], rhos: list[f
     return lines
 
 
-def throughput(run_dir: Path, duration: float, rollouts: int, repeats: int = 3) -> list[str]:
-    """Rollouts/s of the batched engine with the run's drivers (naturalistic, ρ = 0.9, behind
-    the ACC in 3 scenarios), the stacked MLP's inference in blocks (the default) against one
-    pass over all rows, alternated; and whether both gave the same severities and events."""
-    import tailq.models.nets as nets
+def _platoon(run_dir: Path, duration: float):
+    """The check's scenarios (3 of the test split, ``duration`` s) and platoon: the ACC behind
+    2 of the run's drivers at ρ = 0.9, style 0, as ``tailq risk`` builds them."""
     from tailq.api import load
     from tailq.data.dataset import load_prepared
-    from tailq.risk.proposal import Proposal
-    from tailq.risk.sampler import Platoon, simulate
+    from tailq.risk.sampler import Platoon
     from tailq.rollout.ego import load_ego
     from tailq.rollout.scenarios import held_out_scenarios
 
     learned = load(run_dir)
     prepared = load_prepared(learned.summary["dataset"])
     sc = held_out_scenarios(prepared, duration, 3, 0)
-    platoon = Platoon(
-        learned.model,
-        load_ego("tailq.rollout.ego:ACC", {}),
-        2,
-        3,
-        0.9,
-        0.0,
-        prepared.feature_set,
-        learned.name,
-    )
+    ego = load_ego("tailq.rollout.ego:ACC", {})
+    return sc, Platoon(learned.model, ego, 2, 3, 0.9, 0.0, prepared.feature_set, learned.name)
+
+
+def throughput(run_dir: Path, duration: float, rollouts: int, repeats: int = 3) -> list[str]:
+    """Rollouts/s of the batched engine with the run's drivers (naturalistic, ρ = 0.9, behind
+    the ACC in 3 scenarios), the stacked MLP's inference in blocks (the default) against one
+    pass over all rows, alternated; and whether both gave the same severities and events."""
+    import tailq.models.nets as nets
+    from tailq.risk.proposal import Proposal
+    from tailq.risk.sampler import simulate
+
+    sc, platoon = _platoon(run_dir, duration)
     scenario = np.repeat(np.arange(sc.count), rollouts // sc.count)
     natural = Proposal.naturalistic(sc.count, 3, 5)
     blocks = nets.INFERENCE_ROWS
@@ -210,6 +211,59 @@ def throughput(run_dir: Path, duration: float, rollouts: int, repeats: int = 3) 
         lines.append(f"| {label} | {np.median(r):.0f} | {', '.join(f'{x:.0f}' for x in r)} |")
     ratio = np.median(rates["blocks"]) / np.median(rates["one pass"])
     return [*lines, "", f"Blocks ÷ one pass: {ratio:.2f}×.", ""]
+
+
+def variance(
+    run_dir: Path,
+    tmp: Path,
+    common: list[str],
+    rollouts: int,
+    plain: int,
+    duration: float,
+    ttc: float,
+) -> list[str]:
+    """The IS estimator's *true* relative variance per rollout, E[p/q | event] / p − 1, from
+    naturalistic failures: one study (seed 0), then ``plain`` naturalistic rollouts of its
+    scenario with the largest estimate, their innovations' sufficient statistics and the
+    study's mixture density ratio q/p at the failures among them. The weighted sample itself
+    cannot see where q is small; this can."""
+    from tailq.risk.proposal import Proposal, component_log_ratios
+    from tailq.risk.sampler import simulate
+
+    m, _, out = _risk(run_dir, tmp, [*common, f"risk.rollouts={rollouts}"])
+    prop = Proposal.from_dict(json.loads((out / "proposal.json").read_text()))
+    row = max(m["per_scenario"], key=lambda r: r["estimate"])
+    sc, platoon = _platoon(run_dir, duration)
+    natural = Proposal.naturalistic(sc.count, platoon.m, prop.eps.shape[2])
+    stats = []
+    for start in range(0, plain, 4096):
+        n = min(4096, plain - start)
+        b = simulate(
+            sc, platoon, natural, np.full(n, row["scenario"]), 1000 + start, "ttc_below", ttc
+        )
+        stats.append(tuple(x[b.event] for x in (b.x_u0, b.x_eta, b.eps_sum, b.eps_count)))
+    x_u0, x_eta, eps_sum, eps_count = (np.concatenate(x) for x in zip(*stats, strict=True))
+    s = component_log_ratios(
+        prop, np.full(len(x_u0), row["scenario"]), platoon.learned, x_u0, x_eta, eps_sum, eps_count
+    )
+    lam = float(m["risk"]["defensive"])
+    log_q = np.logaddexp(
+        np.log(lam), np.log1p(-lam) + np.logaddexp.reduce(s, axis=1) - np.log(prop.components)
+    )  # log q/p at each naturalistic failure
+    rel_var = float(np.mean(np.exp(-log_q)) / (len(log_q) / plain) - 1)
+    return [
+        f"Scenario {row['scenario']} (the largest IS estimate of seed 0): {plain} naturalistic"
+        f" rollouts, {len(log_q)} failures (p = {len(log_q) / plain:.3g}); the study's"
+        f" {prop.components}-component mixture at them: log q/p from {log_q.min():.2f} to"
+        f" {log_q.max():.2f}, {np.mean(log_q < 0):.0%} below 0.",
+        "",
+        "| IS p̂ (this scenario) | its sample rel. half-width | true relative variance per"
+        " rollout | true rel. half-width at its rollouts |",
+        "| --- | --- | --- | --- |",
+        f"| {_fmt(row['estimate'])} | {_fmt(row['rel_half_width'])} | {rel_var:.3g} |"
+        f" {1.96 * np.sqrt(max(rel_var, 0.0) / row['samples']):.3g} |",
+        "",
+    ]
 
 
 def main(a: argparse.Namespace) -> str:
@@ -267,6 +321,10 @@ def main(a: argparse.Namespace) -> str:
         first = next(iter(runs.values()))
         if "throughput" in a.parts:
             lines += throughput(first, a.check_duration, a.throughput_rollouts)
+        if "variance" in a.parts:
+            lines += variance(
+                first, tmp, check, a.rollouts_check, a.variance_plain, a.check_duration, a.ttc
+            )
         if "unbiased" in a.parts:
             lines += unbiased(
                 first,
@@ -316,7 +374,7 @@ if __name__ == "__main__":
     p.add_argument(
         "--parts",
         nargs="+",
-        choices=["throughput", "unbiased", "efficiency"],
+        choices=["throughput", "variance", "unbiased", "efficiency"],
         default=["unbiased", "efficiency"],
     )
     p.add_argument("--scenarios", type=int, default=10)
@@ -338,6 +396,7 @@ if __name__ == "__main__":
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--first-seed", type=int, default=0)  # seeds from here (split a study)
     p.add_argument("--throughput-rollouts", type=int, default=1500)  # per call
+    p.add_argument("--variance-plain", type=int, default=12000)  # naturalistic rollouts
     p.add_argument("--start", type=float, default=-1.0)  # the collisions' stressed first stage
     p.add_argument("--per-scenario", action="store_true")  # risk.pool=false
     p.add_argument("--threads", type=int, default=2)
