@@ -6,10 +6,12 @@ import argparse
 import contextlib
 import io
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from benchmarks.common import known_truth_dataset, train_run
@@ -17,8 +19,9 @@ from tailq.config import compose
 from tailq.errors import TailqError
 
 
-def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
-    """``tailq risk`` in-process (its table not printed); its metrics.json and wall time."""
+def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float, Path]:
+    """``tailq risk`` in-process (its table not printed); its metrics.json, wall time and
+    output directory."""
     from tailq.risk.task import run
 
     start = time.perf_counter()
@@ -35,34 +38,81 @@ def _risk(run_dir: Path, tmp: Path, overrides: list[str]) -> tuple[dict, float]:
                 ],
             )
         )
-    return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start
+    return json.loads((out / "metrics.json").read_text()), time.perf_counter() - start, out
+
+
+# the risk.* settings that change plain Monte Carlo's estimate (the others tune the proposal)
+PLAIN_KEYS = ("risk.event=", "risk.threshold=")
 
 
 def _fmt(x: float | None, f: str = "{:.3g}") -> str:
     return "-" if x is None else f.format(x)
 
 
+def reference(
+    run_dir: Path, tmp: Path, common: list[str], plain: int, path: Path | None
+) -> tuple[dict, float, bool]:
+    """The plain Monte Carlo estimate of the check's p (and its seconds): read from ``path``
+    where it holds one of the same run, rollout configuration, event and size, else computed
+    (beside a small IS run that ``tailq risk`` needs first) and saved there, so that later
+    studies do not recompute it. The last item says whether it was read."""
+    same = [o for o in common if not o.startswith("risk.") or o.startswith(PLAIN_KEYS)]
+    key = {"run": str(Path(run_dir).resolve()), "overrides": same, "plain": plain}
+    if path is not None and path.exists():
+        saved = json.loads(path.read_text())
+        if saved["key"] == key:
+            return saved["plain_mc"], saved["seconds"], True
+    ref, took, _ = _risk(
+        run_dir, tmp, [*common, f"risk.plain={plain}", "risk.rollouts=2", "risk.cover=false"]
+    )
+    if path is not None:
+        path.write_text(
+            json.dumps({"key": key, "plain_mc": ref["plain_mc"], "seconds": took}, indent=1)
+        )
+    return ref["plain_mc"], took, False
+
+
 def unbiased(
-    run_dir: Path, tmp: Path, common: list[str], plain: int, seeds: int, rollouts: int
+    run_dir: Path,
+    tmp: Path,
+    common: list[str],
+    plain: int,
+    seeds: int,
+    rollouts: int,
+    ref_path: Path | None = None,
+    first_seed: int = 0,
 ) -> list[str]:
-    """IS CIs over seeds against one plain Monte Carlo estimate of the same p."""
-    ref, took = _risk(run_dir, tmp, [*common, f"risk.plain={plain}", f"risk.rollouts={rollouts}"])
-    mc = ref["plain_mc"]
+    """IS CIs over ``seeds`` seeds from ``first_seed`` on against one plain Monte Carlo
+    estimate of the same p (the seeds first: the reference may still be on its way to
+    ``ref_path`` from another process, e.g. the other half of the seeds)."""
+    rows, wall = [], 0.0
+    for seed in range(first_seed, first_seed + seeds):
+        m, t, _ = _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
+        wall += t
+        rows.append((seed, m))
+        print(  # the seeds take long: progress (and the numbers) as they come
+            f"seed {seed}: {m['estimate']:.4g} [{m['ci'][0]:.4g}, {m['ci'][1]:.4g}]"
+            f" ESS {m['ess']:.3g}, {m['rollouts']:.0f} rollouts, {t:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+    mc, took, read = reference(run_dir, tmp, common, plain, ref_path)
     lines = [
-        f"Plain Monte Carlo: {mc['rollouts']:.0f} rollouts, p = {_fmt(mc['estimate'])}"
-        f" [{_fmt(mc['ci'][0])}, {_fmt(mc['ci'][1])}] ({took:.0f} s with seed 0's IS).",
+        f"Plain Monte Carlo: {mc['rollouts']:.0f} rollouts, {mc['event_rollouts']} events,"
+        f" p = {_fmt(mc['estimate'])} [{_fmt(mc['ci'][0])}, {_fmt(mc['ci'][1])}]"
+        f" ({took:.0f} s; {'read from ' + str(ref_path) if read else 'computed'}); per"
+        " scenario "
+        + ", ".join(
+            f"{_fmt(r['estimate'])} ({r['event_rollouts']} events)"
+            for r in mc.get("per_scenario", [])
+        )
+        + ".",
         "",
         "| seed | IS estimate | 95 % CI | rel. half-width | ESS | rollouts | covers plain |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    covered, wall = 0, 0.0
-    for seed in range(seeds):
-        m, t = (
-            (ref, 0.0)
-            if seed == 0
-            else _risk(run_dir, tmp, [*common, f"risk.seed={seed}", f"risk.rollouts={rollouts}"])
-        )
-        wall += t
+    covered = 0
+    for seed, m in rows:
         hit = m["ci"][0] <= mc["estimate"] <= m["ci"][1]
         covered += hit
         lines.append(
@@ -70,10 +120,16 @@ def unbiased(
             f" {_fmt(m['ci'][1])}] | {_fmt(m['rel_half_width'])} | {_fmt(m['ess'])} |"
             f" {m['rollouts']:.0f} | {'yes' if hit else 'no'} |"
         )
+    est = np.array([m["estimate"] for _, m in rows])
+    ess = np.array([m["ess"] for _, m in rows])
     lines += [
         "",
         f"The IS 95 % CIs cover the plain estimate in {covered} of {seeds} seeds"
-        f" ({wall:.0f} s for seeds 1 …).",
+        f" ({wall:.0f} s for the {seeds} seeds). Mean IS estimate {_fmt(est.mean())}"
+        f" ± {_fmt(est.std(ddof=1) / np.sqrt(len(est)) if len(est) > 1 else None)} (its"
+        f" standard error over the seeds) against plain {_fmt(mc['estimate'])};"
+        f" median ESS {_fmt(float(np.median(ess)))} (range {_fmt(ess.min())}–{_fmt(ess.max())});"
+        f" median rollouts {np.median([m['rollouts'] for _, m in rows]):.0f}.",
         "",
     ]
     return lines
@@ -88,7 +144,7 @@ def efficiency(runs: dict[str, Path], tmp: Path, common: list[str], rhos: list[f
     for name, run_dir in runs.items():
         for rho in rhos:
             try:
-                m, took = _risk(run_dir, tmp, [*common, f"rollout.rho={rho}"])
+                m, took, _ = _risk(run_dir, tmp, [*common, f"rollout.rho={rho}"])
             except TailqError as err:  # e.g. no event in tuning: say so, go on
                 lines.append(f"| {name} | {rho:g} | {err} |" + " |" * 8)
                 continue
@@ -103,6 +159,111 @@ def efficiency(runs: dict[str, Path], tmp: Path, common: list[str], rhos: list[f
                 f" {_fmt(m['acceleration'])} | {took:.0f} |"
             )
     return lines
+
+
+def _platoon(run_dir: Path, duration: float):
+    """The check's scenarios (3 of the test split, ``duration`` s) and platoon: the ACC behind
+    2 of the run's drivers at ρ = 0.9, style 0, as ``tailq risk`` builds them."""
+    from tailq.api import load
+    from tailq.data.dataset import load_prepared
+    from tailq.risk.sampler import Platoon
+    from tailq.rollout.ego import load_ego
+    from tailq.rollout.scenarios import held_out_scenarios
+
+    learned = load(run_dir)
+    prepared = load_prepared(learned.summary["dataset"])
+    sc = held_out_scenarios(prepared, duration, 3, 0)
+    ego = load_ego("tailq.rollout.ego:ACC", {})
+    return sc, Platoon(learned.model, ego, 2, 3, 0.9, 0.0, prepared.feature_set, learned.name)
+
+
+def throughput(run_dir: Path, duration: float, rollouts: int, repeats: int = 3) -> list[str]:
+    """Rollouts/s of the batched engine with the run's drivers (naturalistic, ρ = 0.9, behind
+    the ACC in 3 scenarios), the stacked MLP's inference in blocks (the default) against one
+    pass over all rows, alternated; and whether both gave the same severities and events."""
+    import tailq.models.nets as nets
+    from tailq.risk.proposal import Proposal
+    from tailq.risk.sampler import simulate
+
+    sc, platoon = _platoon(run_dir, duration)
+    scenario = np.repeat(np.arange(sc.count), rollouts // sc.count)
+    natural = Proposal.naturalistic(sc.count, 3, 5)
+    blocks = nets.INFERENCE_ROWS
+    rates, outs = {"blocks": [], "one pass": []}, {}
+    for _ in range(repeats):
+        for name, rows in (("one pass", 10**12), ("blocks", blocks)):
+            nets.INFERENCE_ROWS = rows
+            start = time.perf_counter()
+            b = simulate(sc, platoon, natural, scenario, 7, "ttc_below", 12.0)
+            rates[name].append(len(scenario) / (time.perf_counter() - start))
+            outs[name] = (b.severity, b.event)
+    nets.INFERENCE_ROWS = blocks
+    same = all(np.array_equal(x, y) for x, y in zip(outs["blocks"], outs["one pass"], strict=True))
+    lines = [
+        f"Batched engine, {len(scenario)} naturalistic rollouts of {duration:g} s per call,"
+        f" {repeats} calls per variant, alternated; same severities and events: {same}.",
+        "",
+        "| stacked MLP inference | rollouts/s (median) | calls |",
+        "| --- | --- | --- |",
+    ]
+    for name, label in (("one pass", "one pass over all rows"), ("blocks", f"blocks of {blocks}")):
+        r = rates[name]
+        lines.append(f"| {label} | {np.median(r):.0f} | {', '.join(f'{x:.0f}' for x in r)} |")
+    ratio = np.median(rates["blocks"]) / np.median(rates["one pass"])
+    return [*lines, "", f"Blocks ÷ one pass: {ratio:.2f}×.", ""]
+
+
+def variance(
+    run_dir: Path,
+    tmp: Path,
+    common: list[str],
+    rollouts: int,
+    plain: int,
+    duration: float,
+    ttc: float,
+) -> list[str]:
+    """The IS estimator's *true* relative variance per rollout, E[p/q | event] / p − 1, from
+    naturalistic failures: one study (seed 0), then ``plain`` naturalistic rollouts of its
+    scenario with the largest estimate, their innovations' sufficient statistics and the
+    study's mixture density ratio q/p at the failures among them. The weighted sample itself
+    cannot see where q is small; this can."""
+    from tailq.risk.proposal import Proposal, component_log_ratios
+    from tailq.risk.sampler import simulate
+
+    m, _, out = _risk(run_dir, tmp, [*common, f"risk.rollouts={rollouts}"])
+    prop = Proposal.from_dict(json.loads((out / "proposal.json").read_text()))
+    row = max(m["per_scenario"], key=lambda r: r["estimate"])
+    sc, platoon = _platoon(run_dir, duration)
+    natural = Proposal.naturalistic(sc.count, platoon.m, prop.eps.shape[2])
+    stats = []
+    for start in range(0, plain, 4096):
+        n = min(4096, plain - start)
+        b = simulate(
+            sc, platoon, natural, np.full(n, row["scenario"]), 1000 + start, "ttc_below", ttc
+        )
+        stats.append(tuple(x[b.event] for x in (b.x_u0, b.x_eta, b.eps_sum, b.eps_count)))
+    x_u0, x_eta, eps_sum, eps_count = (np.concatenate(x) for x in zip(*stats, strict=True))
+    s = component_log_ratios(
+        prop, np.full(len(x_u0), row["scenario"]), platoon.learned, x_u0, x_eta, eps_sum, eps_count
+    )
+    lam = float(m["risk"]["defensive"])
+    log_q = np.logaddexp(
+        np.log(lam), np.log1p(-lam) + np.logaddexp.reduce(s, axis=1) - np.log(prop.components)
+    )  # log q/p at each naturalistic failure
+    rel_var = float(np.mean(np.exp(-log_q)) / (len(log_q) / plain) - 1)
+    return [
+        f"Scenario {row['scenario']} (the largest IS estimate of seed 0): {plain} naturalistic"
+        f" rollouts, {len(log_q)} failures (p = {len(log_q) / plain:.3g}); the study's"
+        f" {prop.components}-component mixture at them: log q/p from {log_q.min():.2f} to"
+        f" {log_q.max():.2f}, {np.mean(log_q < 0):.0%} below 0.",
+        "",
+        "| IS p̂ (this scenario) | its sample rel. half-width | true relative variance per"
+        " rollout | true rel. half-width at its rollouts |",
+        "| --- | --- | --- | --- |",
+        f"| {_fmt(row['estimate'])} | {_fmt(row['rel_half_width'])} | {rel_var:.3g} |"
+        f" {1.96 * np.sqrt(max(rel_var, 0.0) / row['samples']):.3g} |",
+        "",
+    ]
 
 
 def main(a: argparse.Namespace) -> str:
@@ -131,6 +292,7 @@ def main(a: argparse.Namespace) -> str:
             f"risk.pool={str(not a.per_scenario).lower()}",
             f"risk.windows={a.windows}",
             f"risk.design_points={a.design_points}",
+            *a.set,
         ]
         check = [
             *base,
@@ -157,8 +319,23 @@ def main(a: argparse.Namespace) -> str:
             "",
         ]
         first = next(iter(runs.values()))
+        if "throughput" in a.parts:
+            lines += throughput(first, a.check_duration, a.throughput_rollouts)
+        if "variance" in a.parts:
+            lines += variance(
+                first, tmp, check, a.rollouts_check, a.variance_plain, a.check_duration, a.ttc
+            )
         if "unbiased" in a.parts:
-            lines += unbiased(first, tmp, check, a.plain, a.seeds, a.rollouts_check)
+            lines += unbiased(
+                first,
+                tmp,
+                check,
+                a.plain,
+                a.seeds,
+                a.rollouts_check,
+                a.reference,
+                first_seed=a.first_seed,
+            )
         if "efficiency" not in a.parts:
             return "\n".join(lines)
         lines += [
@@ -195,7 +372,10 @@ if __name__ == "__main__":
     p.add_argument("--windows", type=int, default=5)  # risk.windows
     p.add_argument("--design-points", type=int, default=1)  # risk.design_points
     p.add_argument(
-        "--parts", nargs="+", choices=["unbiased", "efficiency"], default=["unbiased", "efficiency"]
+        "--parts",
+        nargs="+",
+        choices=["throughput", "variance", "unbiased", "efficiency"],
+        default=["unbiased", "efficiency"],
     )
     p.add_argument("--scenarios", type=int, default=10)
     p.add_argument("--followers", type=int, default=2)
@@ -208,7 +388,15 @@ if __name__ == "__main__":
     p.add_argument("--ttc", type=float, default=12.0)  # s; p ≈ 2e-3 at ρ = 0.9 in 4 s
     p.add_argument("--plain", type=int, default=20000)  # plain MC rollouts per scenario
     p.add_argument("--rollouts-check", type=int, default=500)
+    # the plain Monte Carlo reference of the check, read from here if it holds one of the
+    # same run and configuration, else computed and written here
+    p.add_argument("--reference", type=Path)
+    # more tailq risk overrides for every study, e.g. --set risk.refit=300 risk.cover=false
+    p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--seeds", type=int, default=20)
+    p.add_argument("--first-seed", type=int, default=0)  # seeds from here (split a study)
+    p.add_argument("--throughput-rollouts", type=int, default=1500)  # per call
+    p.add_argument("--variance-plain", type=int, default=12000)  # naturalistic rollouts
     p.add_argument("--start", type=float, default=-1.0)  # the collisions' stressed first stage
     p.add_argument("--per-scenario", action="store_true")  # risk.pool=false
     p.add_argument("--threads", type=int, default=2)
