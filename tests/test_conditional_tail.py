@@ -13,15 +13,13 @@ from conftest import fixed_level_rollout, last_output, run_main, run_with_varian
 from test_evaluate import make_prepared
 
 from tailq.models.conditional_tail import (
-    PATIENCE,
     ConditionalGPDTail,
-    TailNet,
-    _train_net,
     fit_conditional_tails,
-    prefer_state,
     stop_rows,
     wrap,
 )
+from tailq.models.tail_choice import far_calibration, prefer_state
+from tailq.models.tail_net import PATIENCE, TailNet, train_net
 from tailq.models.tails import PRIOR_RANGE, XI_RANGE, fit_gpd
 
 EDGE = 0.05  # the law's tails are exactly GPD beyond its 0.05 / 0.95 quantiles
@@ -457,8 +455,6 @@ def test_the_shape_prior_brings_a_small_sample_s_shape_closer_to_the_truth():
 
 
 def test_the_decade_check_flags_a_base_whose_far_quantile_leaves_twice_its_share():
-    from tailq.models.conditional_tail import far_calibration
-
     a = torch.linspace(0, 1, 100_001, dtype=torch.float64)[:, None]  # uniform shares
     right, wrong = (torch.full((len(a), 1), x, dtype=torch.float64) for x in (1e-3, 2e-3))
     assert far_calibration(a, right, "lower", 1e-3)[0]["calibrated"]
@@ -479,7 +475,7 @@ def test_the_tail_nets_loss_has_the_shape_fit_of_fit_gpd(prior):
     part += (torch.from_numpy(z),)
     net = TailNet(3, "constant", "spread", xi_range=PRIOR_RANGE if prior else XI_RANGE).double()
     net.start_at(0.3, 1.0)
-    _train_net(net, part, part, prior)
+    train_net(net, part, part, prior)
     with torch.no_grad():
         xi = float(net(*part[:3])[1].mean())
     assert xi == pytest.approx(fit_gpd(z, prior)[0], abs=0.04)

@@ -214,7 +214,8 @@ def test_cli_bad_settings_are_one_line(tmp_path, override, key):
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
 @pytest.mark.parametrize(("d", "own"), [(1, None), (2, None), (1, "lower")])
 def test_conditional_gpd_tail_is_exported(fmt, d, own):
-    from tailq.models.conditional_tail import ConditionalGPDTail, TailNet
+    from tailq.models.conditional_tail import ConditionalGPDTail
+    from tailq.models.tail_net import TailNet
 
     base = _model("AQF-nlsq", d)
     f = 5 + 2 * (d - 1)

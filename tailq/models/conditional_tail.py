@@ -14,23 +14,14 @@ from torch import Tensor, nn
 
 from tailq.errors import TailqError
 from tailq.models.base import held_out_quantiles, level_index
-from tailq.models.tails import (
-    AUTO_MARGIN,
-    PRIOR_RANGE,
-    XI_RANGE,
-    GPDTail,
-    fit_gpd,
-    log_shape_prior,
-)
+from tailq.models.tail_choice import own_tail_choice, prefer_state
+from tailq.models.tail_net import TailNet, gpd_nll, log_survival, train_net
+from tailq.models.tails import AUTO_MARGIN, PRIOR_RANGE, XI_RANGE, GPDTail, fit_gpd
 
 __all__ = [
     "CANDIDATES",
     "STOP_SHARE",
-    "TailNet",
     "ConditionalGPDTail",
-    "gpd_nll",
-    "base_log_density",
-    "far_calibration",
     "stop_rows",
     "check_levels",
     "fit_conditional_tails",
@@ -42,112 +33,6 @@ __all__ = [
 # tail.lower/inner/upper are null, outermost first (the upper tail mirrors them)
 CANDIDATES = ((0.001, 0.01), (0.01, 0.05), (0.05, 0.25))
 STOP_SHARE = 1 / 3  # of the validation vehicles: early stopping and the threshold criterion
-HIDDEN = 16  # units of the tail network's two hidden layers
-STEPS, PATIENCE, LR, WEIGHT_DECAY = 400, 20, 2e-2, 1e-4  # full-batch Adam on the exceedances
-DENSITY_STEP = 1e-3  # m/s^2: the central difference of a base's cdf that gives its density
-
-
-class TailNet(nn.Module):
-    r"""One tail's GPD parameters at a state: :math:`(\tilde s, \tilde q) \mapsto
-    (\sigma(s), \xi(s))`, with :math:`\tilde q` the base's threshold quantile, both
-    standardised by the fit rows' ``mean`` / ``std``.
-
-    Raw outputs :math:`r = c + g(\tilde s, \tilde q)` (:math:`g` an MLP, 2 hidden layers of
-    :data:`HIDDEN`, its output layer zero at the start so that the net starts at the constant
-    fit :math:`c`); a part that is not ``state`` keeps :math:`c` alone. Shape
-    :math:`\xi = \xi_0 + (\xi_1 - \xi_0)\,\mathrm{sigmoid}(r_1)` in ``xi_range``
-    (``XI_RANGE``; ``PRIOR_RANGE`` for a fit under the shape prior). Scale, with
-    the base's local spread :math:`d(s)`: ``scale="state"`` puts the orthogonal parameter
-    :math:`\nu = \sigma(1 + \xi) = d(s)\,e^{r_0}` (Pasche & Engelke 2024: the Fisher
-    information of :math:`(\nu, \xi)` is diagonal, so the two train without fighting),
-    ``"spread"`` keeps :math:`\sigma = d(s)\,e^{c_0}` (today's scale).
-    """
-
-    def __init__(
-        self,
-        n_in: int,
-        shape: str,
-        scale: str,
-        hidden: int = HIDDEN,
-        xi_range: Sequence[float] = XI_RANGE,
-    ) -> None:
-        super().__init__()
-        self.shape, self.scale, self.hidden = shape, scale, int(hidden)
-        self.xi_range = (float(xi_range[0]), float(xi_range[1]))
-        self.register_buffer("mean", torch.zeros(n_in))
-        self.register_buffer("std", torch.ones(n_in))
-        self.const = nn.Parameter(torch.zeros(2))  # raw (log nu or log beta, xi)
-        self.net = nn.Sequential(
-            nn.Linear(n_in, hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, 2),
-        )
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
-        # which raw outputs the network moves: (scale, shape)
-        self.register_buffer(
-            "mask", torch.tensor([float(scale == "state"), float(shape == "state")])
-        )
-
-    def start_at(self, xi: float, beta: float) -> None:
-        """Set the constants to a constant GPD(xi, beta d(s)) (the network adds 0 at the start)."""
-        lo, hi = self.xi_range
-        frac = min(max((xi - lo) / (hi - lo), 1e-4), 1 - 1e-4)
-        log_scale = math.log(beta * (1 + xi)) if self.scale == "state" else math.log(beta)
-        with torch.no_grad():
-            self.const.copy_(torch.tensor([log_scale, math.log(frac / (1 - frac))]))
-
-    def inputs(self, s: Tensor, threshold: Tensor) -> Tensor:
-        """The network's standardised inputs (n, F + 1)."""
-        x = torch.cat([s, threshold[:, None]], dim=1).to(self.mean.dtype)
-        return (x - self.mean) / self.std
-
-    def forward(self, s: Tensor, threshold: Tensor, spread: Tensor) -> tuple[Tensor, Tensor]:
-        """Scale (n,) and shape (n,) at states ``s`` (n, F), thresholds (n,), spreads (n,)."""
-        return self.from_inputs(self.inputs(s, threshold), spread)
-
-    def from_inputs(self, x: Tensor, spread: Tensor) -> tuple[Tensor, Tensor]:
-        """Scale (n,) and shape (n,) from standardised inputs ``x`` (n, F + 1)."""
-        raw = self.const + self.mask * self.net(x)  # (n, 2)
-        lo, hi = self.xi_range
-        xi = lo + (hi - lo) * torch.sigmoid(raw[:, 1])
-        factor = torch.exp(raw[:, 0])
-        d = spread.clamp_min(0).to(factor.dtype)
-        sigma = d * factor / (1 + xi) if self.scale == "state" else d * factor
-        return sigma, xi
-
-    def to_json(self) -> dict:
-        """The weights as nested lists (JSON: ``summary.json`` holds the whole fit)."""
-        return {
-            "hidden": self.hidden,
-            "shape": self.shape,
-            "scale": self.scale,
-            "xi_range": list(self.xi_range),
-            "state_dict": {
-                k: v.detach().double().cpu().tolist() for k, v in self.state_dict().items()
-            },
-        }
-
-    @classmethod
-    def from_json(cls, params: dict) -> TailNet:
-        """The net :meth:`to_json` wrote (ValueError on anything else)."""
-        try:
-            state = {
-                k: torch.tensor(v, dtype=torch.float64) for k, v in params["state_dict"].items()
-            }
-            net = cls(
-                len(state["mean"]),
-                str(params["shape"]),
-                str(params["scale"]),
-                int(params["hidden"]),
-                params.get("xi_range", XI_RANGE),  # runs before the prior: XI_RANGE
-            ).double()
-            net.load_state_dict(state)
-        except (KeyError, TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"not a tail network ({type(err).__name__}: {err})") from None
-        return net
 
 
 class ConditionalGPDTail(GPDTail):
@@ -179,55 +64,6 @@ class ConditionalGPDTail(GPDTail):
         return sigma.to(threshold.dtype), xi.to(threshold.dtype)
 
 
-def gpd_nll(z: Tensor, sigma: Tensor, xi: Tensor) -> Tensor:
-    r"""GPD negative log-likelihood (n,) of exceedances ``z`` > 0:
-    :math:`\log\sigma + (1 + 1/\xi)\log(1 + \xi z/\sigma)` (:math:`\log\sigma + z/\sigma` at
-    :math:`\xi = 0`), :math:`+\infty` outside the support.
-
-    Example:
-        >>> gpd_nll(torch.tensor([1.0]), torch.tensor([1.0]), torch.tensor([0.0]))
-        tensor([1.])
-    """
-    small = xi.abs() < 1e-6
-    safe = torch.where(small, torch.ones_like(xi), xi)
-    t = 1 + safe * z / sigma
-    body = torch.where(small, z / sigma, (1 + 1 / safe) * torch.log(t.clamp_min(1e-300)))
-    return torch.where(small | (t > 0), torch.log(sigma) + body, torch.full_like(z, math.inf))
-
-
-def _log_survival(z: Tensor, sigma: Tensor, xi: Tensor) -> Tensor:
-    """log P(Z > z) (n,) of a GPD, -inf past a finite endpoint."""
-    small = xi.abs() < 1e-6
-    safe = torch.where(small, torch.ones_like(xi), xi)
-    t = 1 + safe * z / sigma
-    return torch.where(
-        small,
-        -z / sigma,
-        torch.where(t > 0, -torch.log(t.clamp_min(1e-300)) / safe, torch.full_like(z, -math.inf)),
-    )
-
-
-@torch.no_grad()
-def base_log_density(model: Any, s: Tensor, a: Tensor, j: int) -> Tensor | None:
-    r"""A base model's log-density :math:`\log f_j(a_j \mid s, a_{<j})` (n,) of rows ``(s,
-    a)``, float64, from a central difference of its :meth:`cdf` over :data:`DENSITY_STEP`
-    (in float64: a float32 cdf near 1 cannot resolve an upper tail's density); None for a
-    model that has no cdf beyond its trained levels (fixed levels, or none at all)."""
-    if model.fixed_levels is not None or not callable(getattr(model, "cdf", None)):
-        return None
-    m = copy.deepcopy(model).double()
-    device = next(iter(m.parameters()), torch.empty(0)).device
-    s, a = s.double().to(device), a.double().to(device)
-    up, down = a.clone(), a.clone()
-    up[:, j] += DENSITY_STEP
-    down[:, j] -= DENSITY_STEP
-    try:
-        mass = m.cdf(s, up)[:, j] - m.cdf(s, down)[:, j]
-    except NotImplementedError:
-        return None
-    return torch.log(mass.double().cpu().clamp_min(1e-300) / (2 * DENSITY_STEP))
-
-
 def stop_rows(groups: np.ndarray | None, n: int, seed: int) -> Tensor:
     """Which of ``n`` rows (bool (n,)) early-stop the tail fits: the rows of a seeded
     :data:`STOP_SHARE` of the vehicles ``groups`` (n,) (every row its own without them), so
@@ -238,46 +74,6 @@ def stop_rows(groups: np.ndarray | None, n: int, seed: int) -> Tensor:
     stop = np.zeros(len(units), dtype=bool)
     stop[order[: max(1, round(len(units) * STOP_SHARE))]] = True
     return torch.from_numpy(stop[inverse.ravel()])
-
-
-def _train_net(net: TailNet, fit: tuple, stop: tuple, prior: bool) -> dict:
-    """Full-batch Adam on the fit part's NLL, keeping the state of the best early-stop NLL
-    (the start, the constant fit, included). With ``prior``, the fit part's loss adds
-    :func:`~tailq.models.tails.log_shape_prior` of the shapes averaged over its rows, once
-    (the generalized MLE of a constant shape, as :func:`fit_gpd` with ``prior``)."""
-    fit, stop = (
-        (net.inputs(s, t), d.to(net.mean.dtype), z.to(net.mean.dtype)) for s, t, d, z in (fit, stop)
-    )  # the inputs once: the steps are the cost
-
-    def mean_nll(part: tuple, penalised: bool = False) -> Tensor:
-        x, d, z = part
-        sigma, xi = net.from_inputs(x, d)
-        value = gpd_nll(z, sigma, xi).mean()
-        return value - log_shape_prior(xi).mean() / len(z) if penalised else value
-
-    opt = torch.optim.Adam(net.parameters(), lr=LR, weight_decay=WEIGHT_DECAY)
-    with torch.no_grad():
-        best = float(mean_nll(stop))
-    state, bad, steps = {k: v.clone() for k, v in net.state_dict().items()}, 0, 0
-    while steps < STEPS:
-        steps += 1
-        opt.zero_grad()
-        loss = mean_nll(fit, prior)
-        if not torch.isfinite(loss):
-            break
-        loss.backward()
-        opt.step()
-        with torch.no_grad():
-            value = float(mean_nll(stop))
-        if value < best - 1e-7:
-            best, bad = value, 0
-            state = {k: v.clone() for k, v in net.state_dict().items()}
-        else:
-            bad += 1
-            if bad >= PATIENCE:
-                break
-    net.load_state_dict(state)
-    return {"stop_nll": best, "steps": steps}
 
 
 def _candidates(
@@ -340,7 +136,7 @@ def _fit_side(
     const.mask.zero_()
     parts = [(s[m], thr[m], spread[m], over[m]) for m in (fit, held)]
     with torch.enable_grad():
-        trained = _train_net(net, *parts, prior)
+        trained = train_net(net, *parts, prior)
     net.double()
     const.double()
     return {
@@ -377,124 +173,9 @@ def _deviance(
         per = {}
         for name, net in fit["_nets"].items():
             sigma, xi = net(s[rows].double(), thr, spread)
-            per[name] = 2 * (gpd_nll(z, sigma, xi) + _log_survival(z_out, sigma, xi))
+            per[name] = 2 * (gpd_nll(z, sigma, xi) + log_survival(z_out, sigma, xi))
         values.append(per)
     return values
-
-
-def prefer_state(state: Tensor, constant: Tensor) -> tuple[bool, float, float]:
-    r"""The one-standard-error rule between a tail's state-dependent fit and its constant
-    one, from their held-out deviances per row (n,) on the same rows: the state's, only
-    where its mean gain :math:`\bar g` (:math:`g_i` = constant − state) exceeds the gain's
-    standard error :math:`\mathrm{sd}(g)/\sqrt n`. The state net was early-stopped on these
-    rows, so its deviance there is optimistic; a gain within the noise backs no more than one
-    shape and scale factor (Hastie, Tibshirani & Friedman 2009, sec. 7.10).
-
-    Returns:
-        (whether the state fit is kept, the mean gain, its standard error).
-
-    Example:
-        >>> prefer_state(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([1.5, 2.5, 3.5]))
-        (True, 0.5, 0.0)
-    """
-    gain = (constant - state).double()
-    if not bool(torch.isfinite(gain).all()):  # one outside a fit's support: the finite one
-        return bool(torch.isfinite(state).all()), math.nan, math.nan
-    mean = float(gain.mean())
-    se = float(gain.std() / math.sqrt(len(gain))) if len(gain) > 1 else math.inf
-    return mean > se, mean, se
-
-
-def _censored(fit: dict, s: Tensor, a: Tensor, q: Tensor, out_thr: Tensor, side: str) -> Tensor:
-    r"""-2 x the censored log-likelihood (Diks, Panchenko & van Dijk 2011) of each row (n,)
-    of one dim under a fitted POT tail (its chosen net) on anchors ``q`` (n, 2): beyond the
-    outermost threshold ``out_thr`` (n,), the tail's density :math:`\zeta f(z)`; inside it,
-    :math:`1 - \zeta S(z_{out})`, the tail's probability of not getting there."""
-    sign = -1.0 if side == "lower" else 1.0
-    thr, inn = q[:, 0], q[:, 1]
-    spread = (sign * (thr - inn)).clamp_min(1e-12)  # a crossing base: a degenerate tail
-    sigma, xi = fit["_nets"][fit["parametrisation"]](s, thr, spread)
-    z = sign * (a - thr)
-    log_p = math.log(fit["rate"]) + _log_survival((sign * (out_thr - thr)).clamp_min(0), sigma, xi)
-    density = math.log(fit["rate"]) - gpd_nll(z, sigma, xi)
-    return -2 * torch.where(sign * (a - out_thr) > 0, density, torch.log(-torch.expm1(log_p)))
-
-
-def far_calibration(a: Tensor, far_q: Tensor, side: str, far: float) -> list[dict]:
-    """Per action dim, whether a base's own quantile one decade beyond the outermost
-    threshold, ``far_q`` (N, D) at tail probability ``far``, leaves that share of the held-out
-    rows ``a`` (N, D) beyond it: the exact binomial (Clopper-Pearson) 95 % interval of the
-    share beyond holds ``far`` (the evidence evaluate shows on the test split, here on rows
-    the base never trained on).
-
-    Example:
-        >>> a = torch.linspace(0, 1, 10_001)[:, None]
-        >>> [d["calibrated"] for d in far_calibration(a, torch.full((10_001, 1), 0.001),
-        ...                                           "lower", 1e-3)]
-        [True]
-    """
-    from tailq.evaluation.exceedance import clopper_pearson
-
-    sign = -1.0 if side == "lower" else 1.0
-    out = []
-    for j in range(a.shape[1]):
-        k = int((sign * (a[:, j] - far_q[:, j].to(a.dtype)) > 0).sum())
-        lo, hi = (float(x) for x in clopper_pearson(k, len(a)))
-        out.append({"beyond": k, "rows": len(a), "ci": [lo, hi], "calibrated": lo <= far <= hi})
-    return out
-
-
-def _own_tail(
-    model: Any,
-    fits: list[dict],
-    s: Tensor,
-    a: Tensor,
-    q: Tensor,
-    stop: Tensor,
-    side: str,
-    level: float,
-    far_q: Tensor | None,
-) -> dict | None:
-    """Whether one side keeps the base's own law beyond the threshold instead of the chosen
-    GPD ``fits`` (one per dim; ``q`` (N, K, D): the kept candidates' anchors, the outermost
-    first, the chosen one at ``fits[0]["_k"]``): only where (1) the censored likelihood of
-    every early-stop row, summed over the dims, is the base's at least as high as the GPD's
-    (the lower deviance, as between thresholds: the full benchmark found a one-standard-error
-    preference for the base keeping a flow's too light tail on a heavy truth), and (2) the
-    base's quantile a decade further out,
-    ``far_q`` (N, D), is calibrated on every held-out row (:func:`far_calibration`): a few
-    dozen rows beyond the threshold cannot tell a tail that bends off a decade later, the
-    share beyond the next decade's quantile can. None for a base without a density beyond
-    its trained levels."""
-    if far_q is None:
-        return None
-    rows = torch.nonzero(stop).ravel()
-    tail_prob = level if side == "lower" else 1 - level  # the base's, beyond its own quantile
-    sign = -1.0 if side == "lower" else 1.0
-    base = torch.zeros(len(rows), dtype=torch.float64)
-    gpd = torch.zeros(len(rows), dtype=torch.float64)
-    for j, fit in enumerate(fits):
-        out_thr = q[rows, 0, j]
-        beyond = sign * (a[rows, j] - out_thr) > 0
-        log_f = base_log_density(model, s[rows[beyond]], a[rows[beyond]], j)
-        if log_f is None:
-            return None
-        base += -2 * math.log1p(-tail_prob)
-        base[beyond] = base[beyond] - 2 * (log_f - math.log1p(-tail_prob))
-        k = fit["_k"]
-        gpd += _censored(fit, s[rows], a[rows, j], q[rows, 2 * k : 2 * k + 2, j], out_thr, side)
-    finite, gain, se = prefer_state(gpd, base)  # the gain's mean and standard error
-    keep_gpd = finite if math.isnan(gain) else gain > 0
-    far = tail_prob / 10
-    calibration = far_calibration(a, far_q, side, far)
-    calibrated = all(c["calibrated"] for c in calibration)
-    return {
-        "tail": "gpd" if keep_gpd or not calibrated else "base",
-        "gpd_gain": None if math.isnan(gain) else gain,
-        "gpd_gain_se": None if math.isnan(se) else se,
-        "rows": len(rows),
-        "far": {"level": far if side == "lower" else 1 - far, "dims": calibration},
-    }
 
 
 def _choose(
@@ -560,8 +241,9 @@ def fit_conditional_tails(
     net on a few hundred exceedances can fit them a little better and extrapolate worse.
     With ``prior``, every shape is the generalized MLE under
     :func:`~tailq.models.tails.log_shape_prior`. With ``own_tail``, a side keeps the base's own
-    law beyond the threshold where the chosen GPD does not beat it (:func:`_own_tail`;
-    ``tails`` and ``choice[side]["own_tail"]`` record it).
+    law beyond the threshold where the chosen GPD does not beat it
+    (:func:`~tailq.models.tail_choice.own_tail_choice`; ``tails`` and
+    ``choice[side]["own_tail"]`` record it).
 
     Returns:
         The parameters :class:`ConditionalGPDTail` takes (JSON-ready).
@@ -619,7 +301,7 @@ def fit_conditional_tails(
         for fit in fits[best]:
             fit["_k"] = best  # its anchors' place in q[:, cols]
         own = (
-            _own_tail(
+            own_tail_choice(
                 model,
                 fits[best],
                 s64,
